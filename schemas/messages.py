@@ -255,12 +255,15 @@ class HalInfo(Message):
 
     ``kind`` names the HAL implementation (``dummy``, ``heri``, ...); ``rate_hz`` is the nominal
     loop rate (the measured one is the rate of ``<hand>/state``); ``joints`` the commanded joints.
+    ``session`` is the Zenoh id of the HAL's session: hands that share one are reached over one
+    link, so a commander can send them their set-points in one batch.
     """
 
     hand: KeyChunk
     kind: KeyChunk
     rate_hz: Positive
     joints: list[JointName]
+    session: str | None = None
 
 
 MESSAGE_TYPES: list[type[Message]] = [

@@ -404,6 +404,7 @@ class HalRunner:
         # Set-points arrive on Zenoh threads and are applied in order by the loop thread.
         self._inbox: deque[tuple[JointSetpoint, int]] = deque(maxlen=256)
         self._sub: bus.TypedSubscriber[JointSetpoint] | None = None
+        self._session_id: str | None = None  # our Zenoh session's id, once open
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread: threading.Thread | None = None
@@ -472,9 +473,10 @@ class HalRunner:
             self.run(stop)
 
     def _serve(self, session: zenoh.Session, stop: threading.Event) -> None:
+        self._session_id = str(session.zid())
         self.hal.open()
         try:
-            pub = bus.MsgPublisher(session, self.keys.state)
+            pub = bus.MsgPublisher(session, self.keys.state, express=True)  # one state per tick: send it now
             self._sub = bus.TypedSubscriber(session, self.keys.setpoint, JointSetpoint, self._on_setpoint)
             info = session.declare_queryable(hal_info_key(self.keys), self._on_info, complete=True)
             token = bus.declare_alive(session, self.keys.alive("hal"))
@@ -502,7 +504,7 @@ class HalRunner:
     def info(self) -> HalInfo:
         """What this HAL is: the reply of ``<hand>/hal/info``."""
         return HalInfo(hand=self.hal.hand, kind=self.hal.kind_name(), rate_hz=self.hal.rate_hz,
-                       joints=list(self.core.names))
+                       joints=list(self.core.names), session=self._session_id)
 
     def _on_info(self, query: zenoh.Query) -> None:
         try:
