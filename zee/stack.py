@@ -74,8 +74,8 @@ class Stack:
         options = ["--catalogs", str(catalogs)] if catalogs else []
         return self.add(name, "services.extractor.service", [*hands, *options])
 
-    def commander(self, name: str = "commander") -> Service:
-        return self.add(name, "services.commander.service")
+    def commander(self, name: str = "commander", *, rt_priority: int = 0) -> Service:
+        return self.add(name, "services.commander.service", ["--rt-priority", str(rt_priority)] if rt_priority else [])
 
     def hal_dummy(self, hand: str, *, obstacle: str | None = None, rate: float | None = None,
                   name: str | None = None) -> Service:

@@ -19,6 +19,7 @@ from schemas import ActionCatalog, HandInfo, PinchLoose, PinchTight
 from schemas.catalog import Timed
 from schemas.messages import (
     ErrorCode,
+    Fault,
     GoalFeedback,
     GoalResult,
     GoalStatus,
@@ -34,6 +35,7 @@ from zee.bus import RpcError
 STALL_SECONDS = 0.25  # no progress for this long while the reference is ahead → stalled ...
 STALL_SAMPLES = 10  # ... seen in this many states at least: a frozen stream or host is not a stall
 FEEDBACK_PERIOD_S = 0.04  # 25 Hz feedback is plenty for people and UIs
+JUDGE_PERIOD_S = 0.01  # completion and stalls are judged at 100 Hz at most: set-points still flow at the HAL's rate
 MIN_TOLERANCE = 2e-3  # rad (or m for prismatic joints) — completion tolerance floor
 TOLERANCE_FRACTION = 0.005  # of the joint range
 APERTURE_SLACK = 1e-3  # m: a hair beyond the open gap still means "open", below the closest means "closed"
@@ -82,6 +84,10 @@ class Phase:
     status: GoalStatus | None = None
     started_ns: int = 0
     finished_ns: int = 0
+    index: np.ndarray = field(init=False)  # `joints` as an index array: numpy indexes with it directly
+
+    def __post_init__(self) -> None:
+        self.index = np.array(self.joints, dtype=np.intp)
 
     def result(self) -> PhaseResult:
         assert self.status is not None
@@ -99,6 +105,7 @@ class Goal:
     stage_since: float = 0.0
     # The motion of the current phase:
     start: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    delta: np.ndarray = field(default_factory=lambda: np.zeros(0))  # target - start
     duration: float = 0.0
     tolerance: np.ndarray = field(default_factory=lambda: np.zeros(0))
     best_error: float = math.inf
@@ -106,6 +113,7 @@ class Goal:
     samples_without_progress: int = 0
     holding: bool = False  # stalled with on_stall=hold: keep pushing, stop judging stalls
     last_feedback_at: float = -math.inf
+    last_judged_at: float = -math.inf
 
     @property
     def phase(self) -> Phase:
@@ -139,8 +147,14 @@ class HandController:
         self.index = {n: i for i, n in enumerate(self.names)}
         self.reference: np.ndarray | None = None  # set from the first measured state
         self.measured: np.ndarray | None = None
-        self.efforts: np.ndarray = np.zeros(len(self.names))
+        self.measured_at = -math.inf  # when `measured` arrived (the caller's clock)
+        self._effort: list[float] = []  # the latest state's efforts, in the HAL's order
         self.stalled: set[str] = set()
+        self.fatal: Fault | None = None  # the first fatal fault of the latest state
+        self._fresh = False  # a state arrived since the last step
+        self._state_names: list[str] | None = None  # the HAL's joint order, and where ours sit in it
+        self._order = np.zeros(0, dtype=np.intp)
+        self._in_order = False
         self.goal: Goal | None = None
         self.seq = 0
         self._goal_count = 0
@@ -187,6 +201,8 @@ class HandController:
 
     def start(self, request: GraspGoal, now: float, goal_id: str | None = None) -> tuple[Goal, Tick]:
         """Accept a goal (preempting the running one). The tick carries its first set-point."""
+        if self.reference is None and self.measured is not None:  # a state came, no tick yet
+            self.reference = np.clip(self.measured, self.lower, self.upper)
         if self.reference is None:
             raise RpcError(ErrorCode.NO_HAL, f"no state received yet from the HAL of {self.hand}")
         phases = self.plan(request)
@@ -204,8 +220,7 @@ class HandController:
         goal = self.goal
         if goal is None or (goal_id is not None and goal_id != goal.goal_id):
             raise RpcError(ErrorCode.UNKNOWN_GOAL, f"no running goal {goal_id or ''} on {self.hand}".replace("  ", " "))
-        if self.measured is not None and self.reference is not None:  # stop where the hand is
-            self.reference[goal.phase.joints] = self.measured[goal.phase.joints]
+        self._hold_measured(goal.phase)  # stop where the hand is
         return self._finish(GoalStatus.CANCELLED, "cancelled by request", now)
 
     def hal_lost(self, now: float) -> GoalResult | None:
@@ -213,34 +228,58 @@ class HandController:
         result = self._finish(GoalStatus.ABORTED, "hal lost", now) if self.goal is not None else None
         self.reference = None
         self.measured = None
+        self._state_names = None
         return result
 
     # ----------------------------------------------------------------------------------- state in
 
     def on_state(self, state: HandState, now: float) -> Tick:
-        """Take a measured state; return the next set-point and any feedback/result."""
-        positions = dict(zip(state.names, state.position, strict=True))
-        if any(n not in positions for n in self.names):
+        """Take a measured state and step at once (a controller clocked by its HAL's states)."""
+        self.observe(state, now)
+        return self.step(now)
+
+    def observe(self, state: HandState, now: float) -> bool:
+        """Take a measured state; False (and nothing changes) if it lacks an actuated joint."""
+        if state.names != self._state_names:
+            where = {n: i for i, n in enumerate(state.names)}
+            if any(n not in where for n in self.names):
+                return False
+            self._state_names = list(state.names)
+            self._order = np.array([where[n] for n in self.names], dtype=np.intp)
+            self._in_order = self._state_names == self.names  # the usual case: no reordering
+        if len(state.position) != len(self._state_names):
+            return False
+        position = np.array(state.position, dtype=float)
+        self.measured = position if self._in_order else position[self._order]
+        self._effort = state.effort if len(state.effort) == len(self._state_names) else []
+        self.stalled = set(state.stalled) if state.stalled else set()
+        self.fatal = next((f for f in state.faults if f.fatal), None) if state.faults else None
+        self.measured_at = now
+        self._fresh = True
+        return True
+
+    def step(self, now: float) -> Tick:
+        """One control tick: the next set-point and any feedback/result.
+
+        Motion is judged (progress, stall) only on a state measured since the previous tick, so a
+        tick faster than the HAL, or a frozen stream, never counts as "no progress".
+        """
+        if self.measured is None:
             return Tick()
-        self.measured = np.array([positions[n] for n in self.names])
-        if state.effort:
-            efforts = dict(zip(state.names, state.effort, strict=True))
-            self.efforts = np.array([efforts[n] for n in self.names])
-        self.stalled = set(state.stalled)
-        fatal = next((f for f in state.faults if f.fatal), None)
-        if fatal is not None and self.goal is not None:
+        fresh, self._fresh = self._fresh, False
+        if self.fatal is not None and self.goal is not None:
             # The hand is not under control: judging its motion would only invent a stall.
-            self.reference = np.clip(self.measured.copy(), self.lower, self.upper)
+            self.reference = np.clip(self.measured, self.lower, self.upper)
+            fatal = self.fatal
             result = self._finish(GoalStatus.ABORTED, f"hal fault {fatal.code}: {fatal.message}".strip(), now)
             return Tick(self._setpoint(now), None, [result])
         if self.reference is None:
-            self.reference = np.clip(self.measured.copy(), self.lower, self.upper)
-        tick = Tick()
+            self.reference = np.clip(self.measured, self.lower, self.upper)
+        tick = Tick(self._setpoint(now))
         goal = self.goal
-        tick.setpoint = self._setpoint(now)
         if goal is None:
             return tick
-        result = self._advance(goal, now)
+        result = self._advance(goal, now, judge=fresh)
         if result is not None:
             tick.results.append(result)
         elif now - goal.last_feedback_at >= FEEDBACK_PERIOD_S:
@@ -251,12 +290,11 @@ class HandController:
 
     # -------------------------------------------------------------------------------------- inside
 
-    def _advance(self, goal: Goal, now: float) -> GoalResult | None:
-        """Move the goal through its stages; the result when it ends."""
+    def _advance(self, goal: Goal, now: float, judge: bool = True) -> GoalResult | None:
+        """Move the goal through its stages; the result when it ends. ``judge``: a fresh measurement."""
         deadline = goal.request.deadline_s
         if deadline is not None and now - goal.accepted_at > deadline:
-            if self.measured is not None and self.reference is not None:
-                self.reference[goal.phase.joints] = self.measured[goal.phase.joints]
+            self._hold_measured(goal.phase)
             return self._finish(GoalStatus.DEADLINE_EXCEEDED, f"not reached within {deadline:g} s", now)
         while True:
             phase = goal.phase
@@ -265,7 +303,8 @@ class HandController:
                     return None
                 self._begin_motion(goal, now)
             if goal.stage == "moving":
-                outcome = self._judge(goal, now)
+                judge_now = judge and now - goal.last_judged_at >= JUDGE_PERIOD_S
+                outcome = self._judge(goal, now) if judge_now else None
                 if outcome is None:
                     return None
                 status, reason = outcome
@@ -288,7 +327,9 @@ class HandController:
         phase = goal.phase
         # Start from where the hand is: after a grasp the reference may sit inside the object, ahead of the
         # blocked joints, and a trajectory from there would first push on.
-        goal.start = self.measured[phase.joints].copy()
+        # Clipped, so that the whole path (start → target, both inside the limits) stays inside them.
+        goal.start = np.clip(self.measured[phase.index], self.lower[phase.index], self.upper[phase.index])
+        goal.delta = phase.target - goal.start
         velocity = self.velocity[phase.joints]
         if goal.request.max_velocity is not None:
             velocity = np.minimum(velocity, goal.request.max_velocity)
@@ -304,47 +345,60 @@ class HandController:
         assert self.reference is not None
         goal = self.goal
         max_effort = None
+        # The reference never leaves the limits: every write keeps it inside them (see _hold_measured and
+        # _begin_motion), which spares a clip per tick.
+        reference = self.reference
         if goal is not None and goal.stage == "moving":
             tau = 1.0 if goal.duration <= 0 else (now - goal.stage_since) / goal.duration
-            self.reference[goal.phase.joints] = goal.start + minimum_jerk(tau) * (goal.phase.target - goal.start)
+            reference[goal.phase.index] = goal.start + minimum_jerk(tau) * goal.delta
         if goal is not None and goal.request.max_effort is not None:
             limit = self.effort.copy()
-            limit[goal.phase.joints] = np.minimum(limit[goal.phase.joints], goal.request.max_effort)
+            limit[goal.phase.index] = np.minimum(limit[goal.phase.index], goal.request.max_effort)
             max_effort = limit.tolist()
-        self.reference = np.clip(self.reference, self.lower, self.upper)  # never outside the limits
         self.seq += 1
         return JointSetpoint(
             self.hand, self.seq, time.time_ns(), list(self.names), self.reference.tolist(),
             goal.goal_id if goal else None, None, max_effort,
         )
 
+    def _hold_measured(self, phase: Phase) -> None:
+        """Set the reference of the phase's joints to where they are (inside the limits)."""
+        if self.measured is not None and self.reference is not None:
+            joints = phase.index
+            self.reference[joints] = np.clip(self.measured[joints], self.lower[joints], self.upper[joints])
+
     def _judge(self, goal: Goal, now: float) -> tuple[GoalStatus, str] | None:
         """The outcome of the current motion, or None while it goes on."""
         assert self.measured is not None and self.reference is not None
-        joints, target = goal.phase.joints, goal.phase.target
-        error = np.abs(target - self.measured[joints])
-        if now - goal.stage_since >= goal.duration and np.all(error <= goal.tolerance):
+        goal.last_judged_at = now
+        joints, target = goal.phase.index, goal.phase.target
+        measured = self.measured[joints]
+        error = np.abs(target - measured)
+        if now - goal.stage_since >= goal.duration and (error <= goal.tolerance).all():
             return GoalStatus.SUCCEEDED, ""
-        total = float(np.sum(error))
+        total = float(error.sum())
         if total < goal.best_error - 1e-4:
             goal.best_error, goal.last_progress_at, goal.samples_without_progress = total, now, 0
         else:
             goal.samples_without_progress += 1
+        maybe_stuck = now - goal.last_progress_at >= STALL_SECONDS and goal.samples_without_progress >= STALL_SAMPLES
+        if goal.holding or not (self.stalled or maybe_stuck):
+            return None  # the common case, kept cheap: nothing can have stalled
         # A joint counts as blocked only while its reference is ahead of it, towards the target: a stall flag
         # left over from a previous grasp, or a joint moving away from the contact, does not.
-        lag = self.reference[joints] - self.measured[joints]
-        towards_target = np.sign(lag) == np.sign(target - self.measured[joints])
+        lag = self.reference[joints] - measured
+        towards_target = np.sign(lag) == np.sign(target - measured)
         lagging = (np.abs(lag) > goal.tolerance) & towards_target
-        blocked = bool(self.stalled & {self.names[i] for i, lags in zip(joints, lagging, strict=True) if lags})
-        stuck = (now - goal.last_progress_at >= STALL_SECONDS and goal.samples_without_progress >= STALL_SAMPLES
-                 and bool(np.any(lagging)))
-        if (blocked or stuck) and not goal.holding:
+        lagging_names = {self.names[i] for i, lags in zip(goal.phase.joints, lagging, strict=True) if lags}
+        blocked = bool(self.stalled & lagging_names)
+        stuck = maybe_stuck and bool(lagging.any())
+        if blocked or stuck:
             why = "blocked: " + ", ".join(sorted(self.stalled)) if blocked else "no progress"
             match goal.request.on_stall:
                 case OnStall.SUCCEED:  # keep the reference where it is: the grip keeps the force it reached
                     return GoalStatus.HOLDING_OBJECT, why
                 case OnStall.ABORT:  # stop pushing: hold where the hand is
-                    self.reference[joints] = self.measured[joints]
+                    self._hold_measured(goal.phase)
                     return GoalStatus.STALLED, why
                 case OnStall.HOLD:  # keep pushing towards the target until cancel, preemption or deadline
                     goal.holding = True
@@ -381,7 +435,7 @@ class HandController:
                 phase.status, phase.finished_ns = status, time.time_ns() if phase.started_ns else 0
         joints = sorted({i for p in goal.phases for i in p.joints})
         positions = self._positions(goal) if self.measured is not None else {}
-        efforts = {self.names[i]: float(self.efforts[i]) for i in joints}
+        efforts = {self.names[i]: float(self._effort[self._order[i]]) if self._effort else 0.0 for i in joints}
         final = {}  # the pose the goal was heading to: each joint's target in the last phase that set it
         for phase in goal.phases:
             final.update({i: float(t) for i, t in zip(phase.joints, phase.target, strict=True)})

@@ -1,18 +1,23 @@
 """The commander service: grasp goals in, set-point streams out, for every hand on the key space.
 
 It learns hands from the extractor's latched `model` + `catalog`, follows HAL presence by liveliness, and
-runs one `HandController` per hand. Each HAL state sample advances that hand's controller by one tick, so
-set-points flow at the HAL's own rate; a new goal's first set-point is sent at once.
+runs one `HandController` per hand. One control thread steps every hand at its HAL's rate (learnt from
+``<hand>/hal/info``), on a shared time grid and in a fixed order: each hand's set-points leave at a steady
+period whatever the number of hands, instead of queueing behind every other hand's state sample. States
+are read by that thread in one go per tick (no callback per sample). A new goal's first set-point is sent
+at once, from the request.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
 
+import msgspec
 import zenoh
 
 from schemas import ActionCatalog, HandInfo
@@ -23,13 +28,18 @@ from schemas.messages import (
     GoalAccepted,
     GoalResult,
     GraspGoal,
+    HalInfo,
     HandState,
 )
 from services.commander.core import HandController, Tick
 from zee import bus
+from zee.hal import DEFAULT_RATE_HZ, hal_info_key
+from zee.realtime import make_realtime, priority_argument
 
 log = logging.getLogger("zee.commander")
 RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch, per hand
+STALE_S = 0.1  # no state for this long (and 5 periods at least): stop streaming to that hand
+STALE_PERIODS = 5
 
 
 @dataclass
@@ -44,33 +54,50 @@ class HandSlot:
     alive: zenoh.LivelinessToken | None = None
     results: dict[str, GoalResult] = field(default_factory=dict)
     lock: threading.Lock = field(default_factory=threading.Lock)
+    period_ns: int = round(1e9 / DEFAULT_RATE_HZ)  # the HAL's loop period, once its info is known
+    next_ns: int = 0  # its next tick on the monotonic clock
+    link: str = ""  # the HAL's Zenoh session (hands sharing one share a link); "" while unknown
+
+    def stale(self, now: float) -> bool:
+        assert self.controller is not None
+        return now - self.controller.measured_at > max(STALE_S, STALE_PERIODS * self.period_ns / 1e9)
 
 
 class CommanderService:
-    def __init__(self, session: zenoh.Session, space: bus.KeySpace | None = None) -> None:
+    def __init__(self, session: zenoh.Session, space: bus.KeySpace | None = None,
+                 default_rate_hz: float = DEFAULT_RATE_HZ, rt_priority: int = 0) -> None:
         self.session = session
         self.space = space or bus.KeySpace()
+        self.default_period_ns = round(1e9 / default_rate_hz)
+        self.rt_priority = rt_priority
         self.slots: dict[str, HandSlot] = {}
         self._slots_lock = threading.Lock()
         self._declared: list[object] = []
+        self._stop = threading.Event()
+        self._wake = threading.Event()  # a hand became ready: re-plan the next tick
+        self._order_changed = True  # the tick order (hands grouped by link) must be recomputed
+        self._by_state_key: dict[str, HandSlot] = {}  # zee/<hand>/state -> its slot, for the state reader
         any_hand = self.space.all_hands
+        self.states = bus.TypedSubscriber(session, any_hand("state"), HandState)  # drained by the control loop
         self._declared += [
             bus.declare_latched_messages(session, self.space, "model", HandInfo, self._on_description),
             bus.declare_latched_messages(session, self.space, "catalog", ActionCatalog, self._on_description),
-            bus.TypedSubscriber(session, any_hand("state"), HandState, self._on_state),
+            self.states,
             session.declare_queryable(any_hand("rpc/grasp"), bus.rpc_handler(GraspGoal)(self._grasp)),
             session.declare_queryable(any_hand("rpc/cancel"), bus.rpc_handler(CancelRequest)(self._cancel)),
             session.declare_queryable(any_hand("rpc/list"), bus.rpc_handler(ListRequest)(self._list)),
             session.declare_queryable(any_hand("goal/*/result"), self._get_result),
         ]
         self.presence = bus.PresenceWatcher(session, self.space, "hal", self._on_presence)
+        self._loop = threading.Thread(target=self._control_loop, name="commander-loop", daemon=True)
+        self._loop.start()
 
     # --------------------------------------------------------------------------------- hand registry
 
     def slot(self, hand: str) -> HandSlot:
         with self._slots_lock:
             if hand not in self.slots:
-                self.slots[hand] = HandSlot(hand)
+                self.slots[hand] = HandSlot(hand, period_ns=self.default_period_ns)
             return self.slots[hand]
 
     def _on_description(self, hand: str, message: HandInfo | ActionCatalog) -> None:
@@ -86,15 +113,19 @@ class CommanderService:
             if slot.controller is None or isinstance(message, HandInfo):
                 slot.controller = HandController(slot.info, slot.catalog)
                 keys = self.space.hand(slot.hand)
-                slot.setpoints = slot.setpoints or bus.MsgPublisher(self.session, keys.setpoint, express=True)
+                slot.setpoints = slot.setpoints or bus.MsgPublisher(self.session, keys.setpoint)
                 slot.alive = slot.alive or bus.declare_alive(self.session, keys.alive("commander"))
+                self._by_state_key[keys.state] = slot
                 log.info("%s: ready with %d actions", slot.hand, len(slot.catalog.actions))
+                self._order_changed = True
+                self._wake.set()
             else:
                 slot.controller.update_catalog(slot.catalog)
 
     def _on_presence(self, hand: str, alive: bool) -> None:
         log.info("%s: HAL %s", hand, "alive" if alive else "lost")
-        if alive:
+        if alive:  # ask its rate away from the Zenoh thread that delivered the token
+            threading.Thread(target=self._learn_hal, args=(hand,), name=f"hal-info-{hand}", daemon=True).start()
             return
         slot = self.slot(hand)
         with slot.lock:
@@ -102,20 +133,109 @@ class CommanderService:
             if result is not None:
                 self._publish_result(slot, result)
 
-    # ------------------------------------------------------------------------------------ streams
+    def _learn_hal(self, hand: str) -> None:
+        """Tick the hand at its HAL's own rate, batched with the hands its HAL process serves (``hal/info``).
 
-    def _on_state(self, state: HandState, sample: zenoh.Sample) -> None:
-        parts = self.space.split(str(sample.key_expr))
-        if parts is None or parts[0] not in self.slots:
+        A HAL that does not answer is ticked at the default rate, its set-points each sent on their own.
+        """
+        key = hal_info_key(self.space.hand(hand))
+        for attempt in range(3):
+            for reply in self.session.get(key, encoding=bus.MSGPACK, timeout=1.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    info = bus.decode_payload(reply.ok.payload.to_bytes(), HalInfo, reply.ok.encoding)
+                except (msgspec.DecodeError, msgspec.ValidationError) as e:
+                    log.warning("%s: unreadable HAL info: %s", hand, e)
+                    return
+                slot = self.slot(hand)
+                with slot.lock:
+                    slot.period_ns = round(1e9 / info.rate_hz)
+                    slot.link = info.session or ""
+                    self._order_changed = True
+                log.info("%s: %s HAL at %g Hz", hand, info.kind, info.rate_hz)
+                self._wake.set()
+                return
+            if self._stop.wait(0.2 * (attempt + 1)):
+                return
+        log.info("%s: the HAL does not tell its rate: ticking at %g Hz", hand, 1e9 / self.default_period_ns)
+
+    # ------------------------------------------------------------------------------------ control loop
+
+    def _tick_order(self) -> list[HandSlot]:
+        """The ready hands, those of one HAL process together (in the order they became known)."""
+        slots = [s for s in list(self.slots.values()) if s.controller is not None]
+        first: dict[str, int] = {}
+        for k, s in enumerate(slots):
+            first.setdefault(s.link or s.hand, k)
+        log.info("ticking %d hands served by %d HAL processes", len(slots), len(first))
+        return sorted(slots, key=lambda s: first[s.link or s.hand])
+
+    def _control_loop(self) -> None:
+        """Step every ready hand when its tick is due, in a fixed order; then read the states that came.
+
+        Ticks sit on a grid of each hand's period on the monotonic clock, so hands of one rate share
+        their ticks; a tick that is late by more than a period is skipped, not caught up. The set-points
+        of the hands one HAL process serves go out as one batch, flushed by the last of them. States
+        are read after sending, so that each hand's set-point leaves at the same offset from the tick
+        whatever arrived meanwhile; a state is thus at most one period older when it is judged.
+        """
+        why_not = make_realtime(self.rt_priority)
+        if self.rt_priority:
+            log.info("control loop: %s", f"normal priority, SCHED_FIFO {why_not}" if why_not
+                     else f"SCHED_FIFO priority {self.rt_priority}")
+        slots: list[HandSlot] = []
+        while not self._stop.is_set():
+            if self._order_changed:
+                self._order_changed = False
+                slots = self._tick_order()
+            if not slots:
+                self._wake.wait(0.05)
+                self._wake.clear()
+                continue
+            now_ns = time.monotonic_ns()
+            for slot in slots:
+                if slot.next_ns % slot.period_ns or slot.next_ns < now_ns - slot.period_ns:
+                    # New, its rate changed, or it fell behind: back on its grid, missed ticks skipped.
+                    slot.next_ns = -(-now_ns // slot.period_ns) * slot.period_ns
+            due_ns = min(s.next_ns for s in slots)
+            if due_ns > now_ns:
+                self._wake.wait((due_ns - now_ns) / 1e9)
+                self._wake.clear()
+                continue
+            due = [s for s in slots if s.next_ns <= now_ns]
+            for slot in due:
+                slot.next_ns += slot.period_ns
+            now = time.monotonic()
+            ticks = [(slot, tick) for slot in due if (tick := self._step(slot, now)) is not None]
+            for k, (slot, tick) in enumerate(ticks):
+                last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
+                with slot.lock:
+                    self._emit(slot, tick, flush=last_of_link)
+            self.states.drain(self._observe)
+
+    def _observe(self, state: HandState, sample: zenoh.Sample) -> None:
+        slot = self._by_state_key.get(str(sample.key_expr))
+        if slot is None or slot.controller is None:
             return
-        slot = self.slots[parts[0]]
         with slot.lock:
-            if slot.controller is not None:
-                self._emit(slot, slot.controller.on_state(state, time.monotonic()))
+            slot.controller.observe(state, time.monotonic())
 
-    def _emit(self, slot: HandSlot, tick: Tick) -> None:
+    def _step(self, slot: HandSlot, now: float) -> Tick | None:
+        """The hand's tick, or None when it has nothing to send (no HAL, or its states stopped)."""
+        try:
+            with slot.lock:
+                if slot.controller is None or slot.stale(now):
+                    return None
+                tick = slot.controller.step(now)
+        except Exception:  # one hand's failure must not stop the others' streams
+            log.exception("%s: control step failed", slot.hand)
+            return None
+        return tick if tick.setpoint is not None or tick.feedback is not None or tick.results else None
+
+    def _emit(self, slot: HandSlot, tick: Tick, flush: bool = True) -> None:
         if tick.setpoint is not None and slot.setpoints is not None:
-            slot.setpoints.put(tick.setpoint)
+            slot.setpoints.put(tick.setpoint, flush=flush)
         if tick.feedback is not None:
             key = self.space.hand(slot.hand).goal_feedback(tick.feedback.goal_id)
             self.session.put(key, bus.encode_payload(tick.feedback)[0], encoding=bus.MSGPACK)
@@ -145,8 +265,10 @@ class CommanderService:
         slot = self._hand_of(query)
         if not self.presence.is_alive(slot.hand):
             raise bus.RpcError(ErrorCode.NO_HAL, f"no HAL is alive for hand {slot.hand}")
+        assert slot.controller is not None
+        if slot.controller.measured is None:  # the HAL's first states may wait for the next tick: read them now
+            self.states.drain(self._observe)
         with slot.lock:
-            assert slot.controller is not None
             accepted, tick = slot.controller.start(goal, time.monotonic())
             self._emit(slot, tick)
         key = self.space.hand(slot.hand).goal_request(accepted.goal_id)
@@ -177,6 +299,9 @@ class CommanderService:
             log.exception("serving results failed")
 
     def close(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        self._loop.join(timeout=2.0)
         self.presence.close()
         for slot in self.slots.values():
             if slot.alive is not None:
@@ -190,18 +315,32 @@ class CommanderService:
                 item.undeclare()  # type: ignore[attr-defined]
 
 
+def _rate(text: str) -> float:
+    value = float(text)
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"a rate must be a positive number of Hz, not {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    return argparse.ArgumentParser(
+    parser = argparse.ArgumentParser(
         prog="zee-commander",
-        description="Execute grasp goals for every hand whose model and catalog are on the key space.",
+        description="Execute grasp goals for every hand whose model and catalog are on the key space. "
+        "Set-points stream to each hand at its HAL's rate (from <hand>/hal/info).",
     )
+    parser.add_argument("--default-rate", type=_rate, default=DEFAULT_RATE_HZ, metavar="HZ",
+                        help=f"rate for HALs that do not publish their info (default {DEFAULT_RATE_HZ:g})")
+    parser.add_argument("--rt-priority", type=priority_argument, default=0, metavar="N",
+                        help="run the control loop under SCHED_FIFO at priority N (1-99; needs root or "
+                        "CAP_SYS_NICE): steady set-point periods on a busy machine (default 0: off)")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    build_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s commander %(levelname)s %(message)s")
     with bus.open_session() as session:
-        service = CommanderService(session, bus.KeySpace.from_env())
+        service = CommanderService(session, bus.KeySpace.from_env(), args.default_rate, args.rt_priority)
         try:
             bus.run_until_signal()
         finally:

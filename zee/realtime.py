@@ -1,0 +1,53 @@
+"""Real-time scheduling for control-loop threads (Linux).
+
+A 500 Hz loop sharing a small machine with other busy processes is preempted by them at random:
+its period then jitters by as much as the scheduler's time slice. Under ``SCHED_FIFO`` the loop
+thread runs as soon as it wakes, ahead of every normal thread, and without the 50 µs timer slack of
+normal threads. Linux keeps 5 % of every second for normal threads (``sched_rt_runtime_us``), so
+even a loop that never sleeps cannot lock the machine up.
+
+Asking needs root or ``CAP_SYS_NICE`` (in a container: ``cap_add: [SYS_NICE]``); without it the
+loop runs at normal priority and says why.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["MAX_PRIORITY", "make_realtime", "priority_argument"]
+
+MAX_PRIORITY = 99
+
+
+def make_realtime(priority: int) -> str | None:
+    """Put the calling thread under ``SCHED_FIFO`` at ``priority`` (1–99); 0 does nothing.
+
+    Returns None when done (or not asked), else why it could not be done: the caller logs that
+    and goes on at normal priority.
+    """
+    if priority == 0:
+        return None
+    if not 1 <= priority <= MAX_PRIORITY:
+        raise ValueError(f"a real-time priority is 1 to {MAX_PRIORITY}, not {priority}")
+    if not hasattr(os, "sched_setscheduler"):
+        return "this platform has no SCHED_FIFO"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))  # 0: the calling thread
+    except PermissionError:
+        return "not permitted (needs root or CAP_SYS_NICE)"
+    except OSError as e:
+        return str(e)
+    return None
+
+
+def priority_argument(text: str) -> int:
+    """argparse type of a ``--rt-priority`` option: an integer 0–99."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value <= MAX_PRIORITY:
+        raise argparse.ArgumentTypeError(f"a real-time priority is 0 (off) to {MAX_PRIORITY}, not {text!r}")
+    return value
