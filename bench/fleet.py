@@ -1,14 +1,20 @@
 """Fleet benchmark: one commander process driving N hands at R Hz.
 
-The hands live in two "host" processes that speak the HAL side of the wire exactly (HandState out at R Hz with
-absolute-deadline pacing, JointSetpoint in, a liveliness token per hand) but share one loop and one session
-per process, so that the benchmark measures the commander, not a host running N Python HAL loops. Every
-hand is commanded with a slow goal, so all of them stream live trajectories. Per hand, the hosts record the
-arrival period of set-points (jitter = |period − 1/R|) and the gaps in their sequence numbers (dropped).
+The hands live in two "host" processes that speak the HAL side of the wire exactly (HandState out at R Hz
+with absolute-deadline pacing, JointSetpoint in, a liveliness token and a ``hal/info`` answer per hand) but
+share one loop and one session per process, so that the benchmark measures the commander, not a machine
+running N Python HAL loops. Every hand is commanded with a slow goal, so all of them stream live
+trajectories. Per hand, the hosts record the arrival period of set-points (jitter = |period − 1/R|), the gaps
+in their sequence numbers (dropped) and their latency from the commander's stamp (same clock).
 
 For N in a rising series, the largest N whose p99 set-point period jitter stays below 1 ms with no dropped
-set-point is reported. Last line: one JSON object with hands, rate_hz, p99_jitter_us, dropped (+ the series).
-Usage: python bench/fleet.py [--rate 500] [--seconds 3] [--series 8,16,32,48,64]
+set-point is reported. The baseline, measured in the same run at that N: the "floor", a bare Zenoh loop in
+the commander's place (ticks, reads the states, sends each hand a fixed set-point, no control) — what this
+machine and Zenoh give before any commander work. The commander runs its control loop under SCHED_FIFO
+(``--rt-priority``, as a deployment on a busy machine would; 0 turns it off), and so does the floor.
+
+Last line: one JSON object with hands, rate_hz, p99_jitter_us, dropped, the floor's figures and the series.
+Usage: python bench/fleet.py [--rate 500] [--seconds 3] [--series 16,32,48,64,80,96] [--rt-priority 10]
 """
 
 from __future__ import annotations
@@ -28,13 +34,16 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from schemas.messages import GraspGoal, HandState, JointSetpoint  # noqa: E402
+from schemas.messages import GraspGoal, HalInfo, HandState, JointSetpoint  # noqa: E402
 from zee import bus  # noqa: E402
 from zee.client import HandClient  # noqa: E402
+from zee.hal import hal_info_key  # noqa: E402
 from zee.hands import bundled  # noqa: E402
+from zee.realtime import make_realtime  # noqa: E402
 from zee.stack import Stack  # noqa: E402
 
 JOINT = "drive_joint"  # the parallel gripper's single actuator
+HOSTS = 2
 STATS = "bench/fleet/stats"
 
 
@@ -44,39 +53,53 @@ def host_process(hands: list[str], rate: float) -> None:
     period_ns = round(1e9 / rate)
     position = {h: 0.0 for h in hands}
     arrivals: dict[str, list[int]] = {h: [] for h in hands}
+    latencies: dict[str, list[int]] = {h: [] for h in hands}
     seqs: dict[str, list[int]] = {h: [] for h in hands}
     decoder = msgspec.msgpack.Decoder(JointSetpoint)
     lock = threading.Lock()
 
     def on_setpoint(sample: zenoh.Sample) -> None:
-        now = time.monotonic_ns()
+        now, wall = time.monotonic_ns(), time.time_ns()
+        keys.see(str(sample.key_expr))
         setpoint = decoder.decode(sample.payload.to_bytes())
         with lock:
             arrivals[setpoint.hand].append(now)
+            latencies[setpoint.hand].append(wall - setpoint.stamp_ns)
             seqs[setpoint.hand].append(setpoint.seq)
             position[setpoint.hand] = setpoint.position[0]
 
     def stats(query: zenoh.Query) -> None:
         with lock:
-            query.reply(query.key_expr, json.dumps({"arrivals": arrivals, "seqs": seqs}).encode())
+            query.reply(query.key_expr, json.dumps({"arrivals": arrivals, "seqs": seqs, "latencies": latencies}))
             for h in hands:
                 arrivals[h].clear()
+                latencies[h].clear()
                 seqs[h].clear()
 
     encoder = msgspec.msgpack.Encoder()
     with bus.open_session() as session:
-        publishers = {h: session.declare_publisher(space.hand(h).state, express=True) for h in hands}
+        publishers = {h: bus.MsgPublisher(session, space.hand(h).state) for h in hands}
+
+        def info(query: zenoh.Query) -> None:  # as a HAL answers: rate, and the session all these hands share
+            hand = str(query.key_expr).split("/")[-3]
+            reply = HalInfo(hand, "bench", rate, [JOINT], session=str(session.zid()))
+            query.reply(query.key_expr, encoder.encode(reply), encoding=bus.MSGPACK)
+
+        infos = [session.declare_queryable(hal_info_key(space.hand(h)), info) for h in hands]
         tokens = [bus.declare_alive(session, space.hand(h).alive("hal")) for h in hands]
-        sub = session.declare_subscriber(space.all_hands("setpoint"), on_setpoint)
-        queryable = session.declare_queryable(f"{STATS}/{hands[0]}", stats)
+        # One subscriber for all the host's hands (named <host>-<n>): zenoh-python runs each callback
+        # subscriber on its own Python thread, and one thread per hand would only fight for the GIL.
+        keys = bus.KeyCache(session)
+        sub = session.declare_subscriber(f"{space.base}/{group_of(hands[0])}-$*/setpoint", on_setpoint)
+        queryable = session.declare_queryable(stats_key(hands), stats)
         stop = bus.StopEvent()
         with bus.stop_on_signals(stop):
             seq, deadline = 0, time.monotonic_ns()
             while not stop.is_set():
                 stamp = time.time_ns()
-                for h in hands:
+                for k, h in enumerate(hands):  # one batch per tick, flushed by the last state
                     state = HandState(h, seq, stamp, [JOINT], [position[h]], [0.0], [0.0])
-                    publishers[h].put(encoder.encode(state))
+                    publishers[h].put(state, flush=k == len(hands) - 1)
                 seq += 1
                 deadline += period_ns
                 delay = deadline - time.monotonic_ns()
@@ -84,24 +107,94 @@ def host_process(hands: list[str], rate: float) -> None:
                     time.sleep(delay / 1e9)
                 elif delay < -period_ns:
                     deadline = time.monotonic_ns()
-        queryable.undeclare()
-        sub.undeclare()
-        for token in tokens:
-            token.undeclare()
+        for declared in (queryable, sub, *tokens, *infos):
+            declared.undeclare()
         for publisher in publishers.values():
-            publisher.undeclare()
+            publisher.close()
+        keys.close()
 
 
-def measure(n: int, rate: float, seconds: float) -> dict[str, float]:
-    hands = [f"fleet{i:03d}" for i in range(n)]
-    halves = [hands[: n // 2], hands[n // 2:]] if n > 1 else [hands]
+def floor_process(hands: list[str], rate: float, rt_priority: int) -> None:
+    """The baseline in the commander's place: tick, read the states, send every hand a fixed set-point."""
+    space = bus.KeySpace()
+    period_ns = round(1e9 / rate)
+    make_realtime(rt_priority)
+    with bus.open_session() as session:
+        states = bus.TypedSubscriber(session, space.all_hands("state"), HandState)
+        publishers = [bus.MsgPublisher(session, space.hand(h).setpoint) for h in hands]
+        last = [k + 1 == len(hands) or group_of(hands[k + 1]) != group_of(h) for k, h in enumerate(hands)]
+        stop = bus.StopEvent()
+        with bus.stop_on_signals(stop):
+            seq, deadline = 0, -(-time.monotonic_ns() // period_ns) * period_ns
+            while not stop.is_set():
+                delay = deadline - time.monotonic_ns()
+                if delay > 0:
+                    time.sleep(delay / 1e9)
+                seq += 1
+                for k, h in enumerate(hands):
+                    publishers[k].put(JointSetpoint(h, seq, time.time_ns(), [JOINT], [0.0]), flush=last[k])
+                states.drain(lambda _state, _sample: None)
+                deadline += period_ns
+        states.close()
+        for publisher in publishers:
+            publisher.close()
+
+
+def group_of(hand: str) -> str:
+    return hand.rsplit("-", 1)[0]
+
+
+def stats_key(group: list[str]) -> str:
+    return f"bench/fleet/stats/{group_of(group[0])}"
+
+
+def collect(session: zenoh.Session, groups: list[list[str]], rate: float, seconds: float) -> dict[str, float]:
+    """Discard what the hosts measured so far, wait `seconds`, then fetch and summarise their figures."""
+    for group in groups:
+        list(session.get(stats_key(group), timeout=5))
+    time.sleep(seconds)
+    periods: list[np.ndarray] = []
+    latencies: list[np.ndarray] = []
+    dropped = received = 0
+    for group in groups:
+        reply = next(iter(session.get(stats_key(group), timeout=10)))
+        assert reply.ok is not None, f"host {group_of(group[0])} did not answer"
+        data = json.loads(reply.ok.payload.to_bytes())
+        for h in group:
+            arrivals, seqs = np.array(data["arrivals"][h]), np.array(data["seqs"][h])
+            received += len(seqs)
+            latencies.append(np.array(data["latencies"][h]) / 1e3)
+            if len(seqs) > 1:
+                periods.append(np.diff(arrivals) / 1e3)
+                dropped += int(np.sum(np.diff(seqs) - 1))
+    jitter = np.abs(np.concatenate(periods) - 1e6 / rate) if periods else np.array([np.inf])
+    latency = np.concatenate(latencies) if latencies else np.array([np.inf])
+    n = sum(len(g) for g in groups)
+    return {"hands": n, "p99_jitter_us": round(float(np.percentile(jitter, 99)), 1), "dropped": dropped,
+            "received_fraction": round(received / (n * rate * seconds), 3),
+            "latency_p50_us": round(float(np.percentile(latency, 50)), 1),
+            "latency_p99_us": round(float(np.percentile(latency, 99)), 1)}
+
+
+def measure(n: int, rate: float, seconds: float, rt_priority: int, floor: bool = False) -> dict[str, float]:
+    """One run with N hands, driven by the commander (or by the floor loop)."""
+    hosts = min(HOSTS, n)
+    groups = [[f"fleet{k}-{i:03d}" for i in range(k * n // hosts, (k + 1) * n // hosts)] for k in range(hosts)]
+    hands = [h for group in groups for h in group]
     gripper = bundled()["parallel_gripper"]
-    log_dir = Path(os.environ.get("TMPDIR", "/tmp")) / f"zee-bench-fleet-{n}"
+    log_dir = Path(os.environ.get("TMPDIR", "/tmp")) / f"zee-bench-fleet-{n}{'-floor' if floor else ''}"
     with Stack(bus.free_port(), log_dir=log_dir) as stack:
-        stack.extractor(*(f"{h}={gripper[0]},{gripper[1]}" for h in hands), catalogs=log_dir / "catalogs")
-        stack.commander()
-        for k, group in enumerate(halves):
+        for k, group in enumerate(groups):
             stack.add(f"host{k}", "bench.fleet", ["--role", "host", "--rate", str(rate), *group])
+        if floor:
+            stack.add("floor", "bench.fleet", ["--role", "floor", "--rate", str(rate),
+                                               "--rt-priority", str(rt_priority), *hands])
+            for h in hands:
+                stack.wait_ready(h, 60, services=("hal",))
+            time.sleep(1.5)
+            return collect(stack.session, groups, rate, seconds)
+        stack.extractor(*(f"{h}={gripper[0]},{gripper[1]}" for h in hands), catalogs=log_dir / "catalogs")
+        stack.commander(rt_priority=rt_priority)
         for h in hands:
             stack.wait_ready(h, 120)
         session = stack.session
@@ -111,52 +204,53 @@ def measure(n: int, rate: float, seconds: float) -> dict[str, float]:
             with HandClient(session, h) as client:
                 client.send(GraspGoal("single_joint_multiple_tips_2", [JOINT], closure=100.0, max_velocity=0.05))
         time.sleep(0.5)
-        for group in halves:  # discard the warm-up
-            list(session.get(f"{STATS}/{group[0]}", timeout=5))
-        time.sleep(seconds)
-        periods: list[float] = []
-        dropped = received = 0
-        for group in halves:
-            reply = next(iter(session.get(f"{STATS}/{group[0]}", timeout=10)))
-            data = json.loads(reply.ok.payload.to_bytes())
-            for h in group:
-                arrivals, seqs = np.array(data["arrivals"][h]), np.array(data["seqs"][h])
-                received += len(seqs)
-                if len(seqs) > 1:
-                    periods += list(np.diff(arrivals) / 1e3)
-                    dropped += int(np.sum(np.diff(seqs) - 1))
-    jitter = np.abs(np.array(periods) - 1e6 / rate)
-    expected = n * rate * seconds
-    return {"hands": n, "p99_jitter_us": round(float(np.percentile(jitter, 99)), 1), "dropped": dropped,
-            "received_fraction": round(received / expected, 3)}
+        return collect(session, groups, rate, seconds)
+
+
+def passes(row: dict[str, float]) -> bool:
+    return row["p99_jitter_us"] < 1000 and row["dropped"] == 0 and row["received_fraction"] > 0.97
+
+
+def report(what: str, row: dict[str, float], rate: float) -> None:
+    print(f"{what}: {row['hands']:4d} hands at {rate:.0f} Hz: p99 jitter {row['p99_jitter_us']:7.1f} µs, dropped "
+          f"{row['dropped']}, received {row['received_fraction']:.3f}, latency p50/p99 {row['latency_p50_us']:.0f}/"
+          f"{row['latency_p99_us']:.0f} µs {'ok' if passes(row) else 'FAIL'}", file=sys.stderr)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--rate", type=float, default=500.0)
-    parser.add_argument("--seconds", type=float, default=3.0)
-    parser.add_argument("--series", default="8,16,32,48,64")
-    parser.add_argument("--role", choices=["host"], help=argparse.SUPPRESS)
+    parser.add_argument("--rate", type=float, default=500.0, help="HAL rate in Hz (default 500)")
+    parser.add_argument("--seconds", type=float, default=3.0, help="measuring window per N (default 3)")
+    parser.add_argument("--series", default="16,32,48,64,80,96",
+                        help="the N to try, rising; stops at the first failure")
+    parser.add_argument("--rt-priority", type=int, default=10,
+                        help="the commander's (and the floor's) --rt-priority; 0: normal scheduling (default 10)")
+    parser.add_argument("--role", choices=["host", "floor"], help=argparse.SUPPRESS)
     parser.add_argument("hands", nargs="*", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == "host":
         host_process(args.hands, args.rate)
         return 0
+    if args.role == "floor":
+        floor_process(args.hands, args.rate, args.rt_priority)
+        return 0
     os.chdir(ROOT)  # the hosts run as `python -m bench.fleet`
     results = []
     for n in (int(v) for v in args.series.split(",")):
-        row = measure(n, args.rate, args.seconds)
-        results.append(row)
-        ok = row["p99_jitter_us"] < 1000 and row["dropped"] == 0 and row["received_fraction"] > 0.97
-        print(f"{n:4d} hands at {args.rate:.0f} Hz: p99 jitter {row['p99_jitter_us']:8.1f} µs, dropped "
-              f"{row['dropped']}, received {row['received_fraction']:.3f} {'ok' if ok else 'FAIL'}", file=sys.stderr)
-        row["ok"] = ok
-        if not ok:
+        row = measure(n, args.rate, args.seconds, args.rt_priority)
+        report("commander", row, args.rate)
+        results.append({**row, "ok": passes(row)})
+        if not passes(row):
             break
     passing = [r for r in results if r["ok"]]
     best = passing[-1] if passing else results[0]
+    floor = measure(int(best["hands"]), args.rate, args.seconds, args.rt_priority, floor=True)
+    report("floor    ", floor, args.rate)
     print(json.dumps({"hands": best["hands"] if passing else 0, "rate_hz": args.rate,
-                      "p99_jitter_us": best["p99_jitter_us"], "dropped": best["dropped"], "series": results}))
+                      "p99_jitter_us": best["p99_jitter_us"], "dropped": best["dropped"],
+                      "rt_priority": args.rt_priority, "floor_hands": floor["hands"],
+                      "floor_p99_jitter_us": floor["p99_jitter_us"], "floor_dropped": floor["dropped"],
+                      "series": results}))
     return 0
 
 
