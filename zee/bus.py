@@ -602,21 +602,20 @@ class MsgPublisher:
 
     def __init__(self, session: zenoh.Session, key: str, *, express: bool = False) -> None:
         self.key = key
-        self._session = session
-        self._pub = session.declare_publisher(
-            key, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.DROP, express=express
-        )
+        declare = functools.partial(session.declare_publisher, key, encoding=MSGPACK,
+                                    congestion_control=zenoh.CongestionControl.DROP)
+        self._pub = declare(express=express)
+        # An express message takes the batch queued before it along. A declared publisher keeps its
+        # route; a session.put would look the key up again on every call.
+        self._flush = self._pub if express else declare(express=True)
 
     def put(self, msg: Any, *, flush: bool = False) -> None:
-        payload = MSGPACK_ENCODER.encode(msg)
-        if flush:  # an express message takes the batch queued before it along
-            self._session.put(self.key, payload, encoding=MSGPACK, congestion_control=zenoh.CongestionControl.DROP,
-                              express=True)
-        else:
-            self._pub.put(payload)
+        (self._flush if flush else self._pub).put(MSGPACK_ENCODER.encode(msg))
 
     def close(self) -> None:
         self._pub.undeclare()
+        if self._flush is not self._pub:
+            self._flush.undeclare()
 
 
 class KeyCache:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +42,11 @@ TOLERANCE_FRACTION = 0.005  # of the joint range
 APERTURE_SLACK = 1e-3  # m: a hair beyond the open gap still means "open", below the closest means "closed"
 PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance / duration
 SUCCESS = (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
+
+
+def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """``values`` limited to [lower, upper], as a new array (two ufuncs: cheaper than np.clip on small arrays)."""
+    return np.minimum(np.maximum(values, lower), upper)
 
 
 def minimum_jerk(tau: float) -> float:
@@ -184,7 +190,7 @@ class HandController:
             raise RpcError(ErrorCode.INTERNAL, f"catalog names joints the model lacks: {unknown}")
         joints = [self.index[j] for j in action.targets]
         full = np.array(list(action.targets.values()))
-        target = np.clip(self.open[joints] + closure / 100.0 * (full - self.open[joints]),
+        target = clamp(self.open[joints] + closure / 100.0 * (full - self.open[joints]),
                          self.lower[joints], self.upper[joints])
         return Phase(action.name, list(action.elements), closure, wait_before, wait_after, joints, target)
 
@@ -199,19 +205,28 @@ class HandController:
         return [self._phase(s.action, list(s.elements), s.closure * scale, None, s.wait_before, s.wait_after)
                 for s in action.steps]
 
-    def start(self, request: GraspGoal, now: float, goal_id: str | None = None) -> tuple[Goal, Tick]:
-        """Accept a goal (preempting the running one). The tick carries its first set-point."""
+    def start(self, request: GraspGoal, now: float, goal_id: str | None = None,
+              send: Callable[[JointSetpoint], None] | None = None) -> tuple[Goal, Tick]:
+        """Accept a goal (preempting the running one). The tick carries its first set-point.
+
+        ``send``, if given, gets that set-point as soon as it exists (and the tick then carries none):
+        the preempted goal's result and the first judgement are built after it has left.
+        """
         if self.reference is None and self.measured is not None:  # a state came, no tick yet
-            self.reference = np.clip(self.measured, self.lower, self.upper)
+            self.reference = clamp(self.measured, self.lower, self.upper)
         if self.reference is None:
             raise RpcError(ErrorCode.NO_HAL, f"no state received yet from the HAL of {self.hand}")
         phases = self.plan(request)
-        tick = Tick()
-        if self.goal is not None:
-            tick.results.append(self._finish(GoalStatus.PREEMPTED, "a newer goal took over", now))
+        previous = self.goal
         goal = self.goal = Goal(goal_id or self.new_goal_id(), request, phases, now, stage_since=now)
-        finished = self._advance(goal, now)  # a phase without wait starts moving at once (or is already there)
-        tick.setpoint = self._setpoint(now)
+        self._advance(goal, now, judge=False)  # a phase without wait starts moving at once: nothing can end yet
+        tick = Tick(self._setpoint(now))
+        if send is not None:
+            send(tick.setpoint)
+            tick.setpoint = None
+        if previous is not None:
+            tick.results.append(self._finish(GoalStatus.PREEMPTED, "a newer goal took over", now, previous))
+        finished = self._advance(goal, now)  # already there?
         if finished is not None:
             tick.results.append(finished)
         return goal, tick
@@ -269,12 +284,12 @@ class HandController:
         fresh, self._fresh = self._fresh, False
         if self.fatal is not None and self.goal is not None:
             # The hand is not under control: judging its motion would only invent a stall.
-            self.reference = np.clip(self.measured, self.lower, self.upper)
+            self.reference = clamp(self.measured, self.lower, self.upper)
             fatal = self.fatal
             result = self._finish(GoalStatus.ABORTED, f"hal fault {fatal.code}: {fatal.message}".strip(), now)
             return Tick(self._setpoint(now), None, [result])
         if self.reference is None:
-            self.reference = np.clip(self.measured, self.lower, self.upper)
+            self.reference = clamp(self.measured, self.lower, self.upper)
         tick = Tick(self._setpoint(now))
         goal = self.goal
         if goal is None:
@@ -328,7 +343,7 @@ class HandController:
         # Start from where the hand is: after a grasp the reference may sit inside the object, ahead of the
         # blocked joints, and a trajectory from there would first push on.
         # Clipped, so that the whole path (start → target, both inside the limits) stays inside them.
-        goal.start = np.clip(self.measured[phase.index], self.lower[phase.index], self.upper[phase.index])
+        goal.start = clamp(self.measured[phase.index], self.lower[phase.index], self.upper[phase.index])
         goal.delta = phase.target - goal.start
         velocity = self.velocity[phase.joints]
         if goal.request.max_velocity is not None:
@@ -365,7 +380,7 @@ class HandController:
         """Set the reference of the phase's joints to where they are (inside the limits)."""
         if self.measured is not None and self.reference is not None:
             joints = phase.index
-            self.reference[joints] = np.clip(self.measured[joints], self.lower[joints], self.upper[joints])
+            self.reference[joints] = clamp(self.measured[joints], self.lower[joints], self.upper[joints])
 
     def _judge(self, goal: Goal, now: float) -> tuple[GoalStatus, str] | None:
         """The outcome of the current motion, or None while it goes on."""
@@ -426,10 +441,12 @@ class HandController:
         joints = sorted({i for p in goal.phases for i in p.joints})
         return {self.names[i]: float(self.measured[i]) for i in joints}
 
-    def _finish(self, status: GoalStatus, reason: str, now: float) -> GoalResult:
-        goal = self.goal
+    def _finish(self, status: GoalStatus, reason: str, now: float, goal: Goal | None = None) -> GoalResult:
+        """End ``goal`` (the running one by default) and build its result."""
+        goal = goal or self.goal
         assert goal is not None
-        self.goal = None
+        if goal is self.goal:
+            self.goal = None
         for phase in goal.phases:  # the phases that had not ended share the goal's fate (started_ns 0: never began)
             if phase.status is None:
                 phase.status, phase.finished_ns = status, time.time_ns() if phase.started_ns else 0

@@ -77,6 +77,7 @@ class CommanderService:
         self._wake = threading.Event()  # a hand became ready: re-plan the next tick
         self._order_changed = True  # the tick order (hands grouped by link) must be recomputed
         self._by_state_key: dict[str, HandSlot] = {}  # zee/<hand>/state -> its slot, for the state reader
+        self._rpc_keys = bus.KeyCache(session)  # each hand's rpc keys, so Zenoh routes its requests from a cache
         any_hand = self.space.all_hands
         self.states = bus.TypedSubscriber(session, any_hand("state"), HandState)  # drained by the control loop
         self._declared += [
@@ -116,6 +117,8 @@ class CommanderService:
                 slot.setpoints = slot.setpoints or bus.MsgPublisher(self.session, keys.setpoint)
                 slot.alive = slot.alive or bus.declare_alive(self.session, keys.alive("commander"))
                 self._by_state_key[keys.state] = slot
+                for name in ("grasp", "cancel", "list"):
+                    self._rpc_keys.see(keys.rpc(name))
                 log.info("%s: ready with %d actions", slot.hand, len(slot.catalog.actions))
                 self._order_changed = True
                 self._wake.set()
@@ -269,7 +272,10 @@ class CommanderService:
         if slot.controller.measured is None:  # the HAL's first states may wait for the next tick: read them now
             self.states.drain(self._observe)
         with slot.lock:
-            accepted, tick = slot.controller.start(goal, time.monotonic())
+            setpoints = slot.setpoints
+            assert setpoints is not None
+            accepted, tick = slot.controller.start(goal, time.monotonic(),
+                                                   send=lambda setpoint: setpoints.put(setpoint, flush=True))
             self._emit(slot, tick)
         key = self.space.hand(slot.hand).goal_request(accepted.goal_id)
         self.session.put(key, bus.encode_payload(goal)[0], encoding=bus.MSGPACK)
@@ -308,6 +314,7 @@ class CommanderService:
                 slot.alive.undeclare()
             if slot.setpoints is not None:
                 slot.setpoints.close()
+        self._rpc_keys.close()
         for item in self._declared:
             if isinstance(item, bus.TypedSubscriber):
                 item.close()
