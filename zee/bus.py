@@ -63,6 +63,7 @@ __all__ = [
     "HandKeys",
     "InvalidHandId",
     "InvalidKeyChunk",
+    "KeyCache",
     "KeySpace",
     "LogThrottle",
     "MsgPublisher",
@@ -641,6 +642,10 @@ class KeyCache:
         except zenoh.ZError:  # closing session, or not a concrete key: nothing to cache
             self._declared[key] = zenoh.KeyExpr(key)
 
+    def declared(self) -> list[str]:
+        """The keys declared so far, in the order they came."""
+        return list(self._declared)
+
     def close(self) -> None:
         for key in self._declared.values():
             with contextlib.suppress(zenoh.ZError):
@@ -676,6 +681,7 @@ class TypedSubscriber(Generic[T]):
         self.errors = 0
         self.last_error: str | None = None
         self._type = msg_type
+        self._msgpack = msgpack_decoder(msg_type)
         self._lock = threading.Lock()
         self._warn = LogThrottle(log)
         self._keys = KeyCache(session) if "*" in key or "$" in key else None  # exact keys are declared already
@@ -698,7 +704,11 @@ class TypedSubscriber(Generic[T]):
         if self._keys is not None:
             self._keys.see(str(sample.key_expr))
         try:
-            msg = decode_payload(sample.payload.to_bytes(), self._type, sample.encoding)
+            data = sample.payload.to_bytes()
+            if data and (0x80 <= data[0] <= 0x8F or data[0] in (0xDE, 0xDF)):
+                msg = self._msgpack.decode(data)  # a msgpack map, never JSON text: no need to read the encoding
+            else:
+                msg = decode_payload(data, self._type, sample.encoding)
         except (msgspec.DecodeError, msgspec.ValidationError) as e:
             with self._lock:
                 self.garbage += 1
