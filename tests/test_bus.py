@@ -27,6 +27,7 @@ from schemas.messages import (
     GoalAccepted,
     GraspGoal,
     HandState,
+    JointSetpoint,
     encode,
 )
 from zee import bus
@@ -317,6 +318,61 @@ def test_typed_subscriber_counts_garbage_and_keeps_going(pair: tuple[zenoh.Sessi
         assert sub.received == len(got) and all(m.seq == 0 for m in got[:-1])
     finally:
         pub.close()
+        sub.close()
+
+
+def test_drained_subscriber_hands_samples_over_on_the_callers_thread(
+    pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    a, b = pair
+    sub = bus.TypedSubscriber(b, "zee/*/state", HandState, capacity=8)  # no callback: a ring to drain
+    pub = bus.MsgPublisher(a, "zee/h1/state")
+    got: list[tuple[int, int]] = []
+    try:
+        assert eventually(lambda: (pub.put(HandState("h1", 0, 1, ["j"], [0.0]), flush=True),
+                                   sub.drain(lambda m, _s: got.append((m.seq, threading.get_ident()))))[1] > 0)
+        got.clear()
+        time.sleep(0.05)
+        sub.drain(lambda m, _s: None)  # probes still in flight
+        for seq in range(1, 21):  # more than the ring holds: the oldest go, the newest stay
+            pub.put(HandState("h1", seq, 1, ["j"], [0.0]), flush=seq == 20)
+        a.put("zee/h2/state", b"\xc1garbage")
+        time.sleep(0.3)  # all of it has landed in the ring long before
+        sub.drain(lambda m, _s: got.append((m.seq, threading.get_ident())))
+        assert [seq for seq, _ in got] == list(range(14, 21))  # 7 states and the garbage fill the ring of 8
+        assert {thread for _, thread in got} == {threading.get_ident()}
+        assert sub.garbage == 1
+    finally:
+        pub.close()
+        sub.close()
+
+
+def test_key_cache_declares_each_key_once_up_to_its_limit(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    _, b = pair
+    keys = bus.KeyCache(b, limit=2)
+    for key in ("zee/h1/state", "zee/h2/state", "zee/h1/state", "zee/h3/state"):
+        keys.see(key)
+    assert keys.declared() == ["zee/h1/state", "zee/h2/state"]
+    keys.close()
+    assert keys.declared() == []
+
+
+def test_flush_sends_what_was_batched_in_order(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    a, b = pair
+    got: list[int] = []
+    sub = bus.TypedSubscriber(b, "zee/*/setpoint", JointSetpoint, lambda m, _s: got.append(m.seq))
+    pubs = [bus.MsgPublisher(a, f"zee/h{k}/setpoint") for k in range(4)]
+    try:
+        assert eventually(lambda: (pubs[0].put(JointSetpoint("h0", 0, 1, ["j"], [0.0]), flush=True), got)[1])
+        time.sleep(0.05)
+        got.clear()
+        for seq in range(1, 41):  # one burst over four keys, flushed by its last message
+            pubs[seq % 4].put(JointSetpoint(f"h{seq % 4}", seq, 1, ["j"], [0.0]), flush=seq == 40)
+        assert eventually(lambda: len(got) == 40)
+        assert got == list(range(1, 41))
+    finally:
+        for pub in pubs:
+            pub.close()
         sub.close()
 
 

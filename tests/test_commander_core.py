@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from schemas import ActionCatalog, HandInfo, PinchTight
-from schemas.messages import GoalStatus, GraspGoal, HandState, OnStall
+from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint, OnStall
 from services.commander.core import HandController, closure_for_aperture
 from services.extractor.extract import extract
 from zee.bus import RpcError
@@ -133,3 +133,43 @@ def test_a_fatal_hal_fault_aborts_the_goal_with_its_reason() -> None:
     (result,) = controller.on_state(lost, 0.02).results
     assert result.status == GoalStatus.ABORTED and result.reason == "hal fault xbot2_lost: no state for 0.5 s"
     assert controller.goal is None
+
+
+def test_ticks_without_a_fresh_state_stream_but_never_judge_a_stall() -> None:
+    """A tick faster than the HAL, or a frozen stream, is not "no progress"."""
+    _, info, catalog = five()
+    controller = HandController(info, catalog)
+    controller.on_state(state(controller, controller.open), 0.0)
+    controller.start(GraspGoal("trig", ["index"], closure=100.0, on_stall=OnStall.ABORT), 0.0)
+    for t in np.arange(0.002, 1.0, 0.002):  # 1 s of ticks, no state after the first: set-points, no verdict
+        tick = controller.step(float(t))
+        assert tick.setpoint is not None and not tick.results
+    results = []
+    for t in np.arange(1.0, 2.0, 0.002):  # the same frozen hand, now measured at every tick
+        controller.observe(state(controller, controller.open), float(t))
+        results += controller.step(float(t)).results
+    assert [r.status for r in results] == [GoalStatus.STALLED]
+
+
+def test_states_in_the_hals_own_joint_order_are_read_by_name() -> None:
+    _, info, catalog = five()
+    controller = HandController(info, catalog)
+    names = [*reversed(controller.names), "some_mimic_joint"]
+    positions = [float(i) / 10 for i in range(len(names))]
+    assert controller.observe(HandState("ff", 0, 0, names, positions), 0.0)
+    assert controller.measured is not None
+    assert controller.measured.tolist() == [positions[names.index(n)] for n in controller.names]
+    assert not controller.observe(HandState("ff", 1, 0, names[1:], positions[1:]), 0.1)  # a joint missing
+    assert controller.measured.tolist() == [positions[names.index(n)] for n in controller.names]  # unchanged
+
+
+def test_the_first_setpoint_leaves_before_the_preempted_result_is_built() -> None:
+    _, info, catalog = five()
+    controller = HandController(info, catalog)
+    controller.on_state(state(controller, controller.open), 0.0)
+    first, _ = controller.start(GraspGoal("trig", ["index"], closure=100.0), 0.0)
+    sent: list[JointSetpoint] = []
+    second, tick = controller.start(GraspGoal("trig", ["middle"], closure=50.0), 0.1, send=sent.append)
+    assert [s.goal_id for s in sent] == [second.goal_id] and tick.setpoint is None
+    assert [(r.goal_id, r.status) for r in tick.results] == [(first.goal_id, GoalStatus.PREEMPTED)]
+    assert controller.goal is second

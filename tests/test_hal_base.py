@@ -20,9 +20,9 @@ import pytest
 import zenoh
 from conftest import eventually
 
-from schemas.messages import Fault, FaultCode, HandState, JointSetpoint, encode
+from schemas.messages import Fault, FaultCode, HalInfo, HandState, JointSetpoint, encode
 from zee import bus
-from zee.hal import Hal, HalCore, HalRunner, JointLimit, Reference, Sensed
+from zee.hal import Hal, HalCore, HalRunner, JointLimit, Reference, Sensed, hal_info_key
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -346,6 +346,17 @@ def test_hal_is_present_while_it_runs(port: int, client: Client) -> None:
         finally:
             runner.stop()
         assert watch.wait(HAND, alive=False, timeout=2.0)
+
+
+def test_hal_info_tells_kind_rate_joints_and_its_session(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
+    def ask() -> list[zenoh.Reply]:
+        return [r for r in client.session.get(hal_info_key(client.keys), timeout=1.0) if r.ok is not None]
+
+    assert eventually(lambda: bool(ask()))
+    reply = ask()[0].ok
+    info = bus.decode_payload(reply.payload.to_bytes(), HalInfo, reply.encoding)
+    assert (info.hand, info.rate_hz, info.joints) == (HAND, hal.rate_hz, [j.name for j in hal.joints])
+    assert info.session in {str(zid) for zid in client.session.info.peers_zid()}  # the HAL's own session
 
 
 HAL_PROCESS = textwrap.dedent(

@@ -24,7 +24,8 @@ from zee.stack import Stack
 pytestmark = pytest.mark.timeout(300)
 
 HAND = "ff"  # five_finger under another id: hand ids are the commander's, not the URDF's
-GRIPPER = "grip"  # parallel_gripper with a virtual sphere between the jaws
+GRIPPER = "grip"  # parallel_gripper with a virtual sphere between the jaws, its HAL at GRIPPER_HZ
+GRIPPER_HZ = 250.0
 NO_HAL = "lonely"  # served by the extractor, no HAL
 FIVE = bundled()["five_finger"]
 PARALLEL = bundled()["parallel_gripper"]
@@ -61,7 +62,7 @@ def stack() -> Iterator[Stack]:
         s.extractor(source(HAND, FIVE), source(GRIPPER, PARALLEL), source(NO_HAL, PARALLEL))
         s.commander()
         s.hal_dummy(source(HAND, FIVE), name="hal_ff")
-        s.hal_dummy(source(GRIPPER, PARALLEL), obstacle=SPHERE, name="hal_grip")
+        s.hal_dummy(source(GRIPPER, PARALLEL), obstacle=SPHERE, rate=GRIPPER_HZ, name="hal_grip")
         s.wait_ready(HAND, 60)
         s.wait_ready(GRIPPER, 60)
         yield s
@@ -164,6 +165,23 @@ def test_deadline(stack: Stack, client: HandClient) -> None:
     result = client.grasp(GraspGoal("trig", ["little"], closure=100.0, max_velocity=0.2, deadline_s=0.3), timeout=5)
     assert result is not None and result.status == GoalStatus.DEADLINE_EXCEEDED
     client.grasp(GraspGoal("trig", ["little"], closure=0.0), timeout=10)
+
+
+def test_setpoints_stream_at_each_hals_own_rate(stack: Stack) -> None:
+    """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 250 Hz here)."""
+    assert stack.session is not None
+    times: dict[str, list[int]] = {HAND: [], GRIPPER: []}
+    subs = [stack.session.declare_subscriber(bus.KeySpace().hand(h).setpoint,
+                                             lambda _s, h=h: times[h].append(time.monotonic_ns())) for h in times]
+    try:
+        time.sleep(2.0)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+    for hand, rate in ((HAND, 500.0), (GRIPPER, GRIPPER_HZ)):
+        stamps = np.array(times[hand][len(times[hand]) // 4:])  # past the subscription's start
+        measured = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+        assert measured == pytest.approx(rate, rel=0.1), hand
 
 
 def test_pinch_on_a_virtual_object_holds_it(stack: Stack) -> None:

@@ -1,0 +1,46 @@
+"""zee.realtime: SCHED_FIFO for control-loop threads, and its CLI option."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import threading
+
+import pytest
+
+from services.commander.service import build_parser
+from zee.realtime import make_realtime, priority_argument
+
+
+def test_priority_zero_asks_nothing_and_out_of_range_is_refused() -> None:
+    assert make_realtime(0) is None
+    for bad in (-1, 100):
+        with pytest.raises(ValueError, match="1 to 99"):
+            make_realtime(bad)
+
+
+def test_a_thread_runs_under_sched_fifo_or_says_why_not() -> None:
+    seen: list[tuple[str | None, int]] = []
+
+    def loop() -> None:
+        why_not = make_realtime(5)
+        seen.append((why_not, os.sched_getscheduler(0)))
+
+    thread = threading.Thread(target=loop)
+    thread.start()
+    thread.join()
+    (why_not, policy), = seen
+    if why_not is None:
+        assert policy == os.SCHED_FIFO
+    else:  # an unprivileged run: the thread stays at normal priority, and the reason names the need
+        assert policy == os.SCHED_OTHER and "CAP_SYS_NICE" in why_not
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only that thread changed
+
+
+@pytest.mark.parametrize("text", ["-1", "100", "ten", "1.5"])
+def test_the_commanders_rt_priority_option_is_checked(text: str) -> None:
+    with pytest.raises(argparse.ArgumentTypeError):
+        priority_argument(text)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--rt-priority", text])
+    assert build_parser().parse_args(["--rt-priority", "20"]).rt_priority == 20
