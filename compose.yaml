@@ -63,7 +63,10 @@ services:
 
   commander:
     <<: *zee
-    command: ["python", "-m", "services.commander.service"]
+    # The control loop runs under SCHED_FIFO (steady set-point periods on a busy host); SYS_NICE is
+    # the one capability that needs. Without it the commander logs so and runs at normal priority.
+    command: ["python", "-m", "services.commander.service", "--rt-priority", "10"]
+    cap_add: [SYS_NICE]
     environment:
       ZEE_MODE: client
       ZEE_CONNECT: tcp/router:7447
