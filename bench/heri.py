@@ -245,7 +245,7 @@ def run_zee(endpoints: Endpoints, observer: Observer, seconds: float) -> tuple[d
                 ready.set()
 
         sub = bus.TypedSubscriber(session, keys.state, HandState, on_state)
-        pub = bus.MsgPublisher(session, keys.setpoint, express=True)  # express: as the commander sends
+        pub = bus.MsgPublisher(session, keys.setpoint, express=True)  # one hand: each set-point flushed
         hal = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
         try:
             if not ready.wait(15.0):

@@ -905,6 +905,7 @@ class Recorder:
         self.dropped = 0
         self._drop_lock = threading.Lock()  # taken only on overflow: Zenoh threads may race on +=
         self._declared: list[Any] = []
+        self._keys = bus.KeyCache(session)  # every key recorded, declared by the writer thread
         self._writer: LogWriter | None = None
         self._last: LogWriter | None = None
         self._thread: threading.Thread | None = None
@@ -1012,6 +1013,7 @@ class Recorder:
             if self._thread is not None:
                 self._thread.join()
                 self._thread = None
+            self._keys.close()
             self._last, self._writer = writer, None
             log.info("stopped; %d messages in %s", writer.messages, ", ".join(str(p) for p in writer.files))
             return self.status()
@@ -1100,6 +1102,8 @@ class Recorder:
 
     def _handle(self, writer: LogWriter, tag: int, sample: zenoh.Sample, recv_ns: int) -> None:
         key = str(sample.key_expr)
+        if tag == _SAMPLE:
+            self._keys.see(key)  # the next samples on it are routed from Zenoh's cache
         if tag == _LIVELINESS:
             writer.write_liveliness(key, sample.kind == zenoh.SampleKind.PUT, recv_ns)
             return

@@ -36,7 +36,6 @@ from zee.bus import RpcError
 STALL_SECONDS = 0.25  # no progress for this long while the reference is ahead → stalled ...
 STALL_SAMPLES = 10  # ... seen in this many states at least: a frozen stream or host is not a stall
 FEEDBACK_PERIOD_S = 0.04  # 25 Hz feedback is plenty for people and UIs
-JUDGE_PERIOD_S = 0.01  # completion and stalls are judged at 100 Hz at most: set-points still flow at the HAL's rate
 MIN_TOLERANCE = 2e-3  # rad (or m for prismatic joints) — completion tolerance floor
 TOLERANCE_FRACTION = 0.005  # of the joint range
 APERTURE_SLACK = 1e-3  # m: a hair beyond the open gap still means "open", below the closest means "closed"
@@ -119,7 +118,6 @@ class Goal:
     samples_without_progress: int = 0
     holding: bool = False  # stalled with on_stall=hold: keep pushing, stop judging stalls
     last_feedback_at: float = -math.inf
-    last_judged_at: float = -math.inf
 
     @property
     def phase(self) -> Phase:
@@ -318,8 +316,7 @@ class HandController:
                     return None
                 self._begin_motion(goal, now)
             if goal.stage == "moving":
-                judge_now = judge and now - goal.last_judged_at >= JUDGE_PERIOD_S
-                outcome = self._judge(goal, now) if judge_now else None
+                outcome = self._judge(goal, now) if judge else None
                 if outcome is None:
                     return None
                 status, reason = outcome
@@ -385,7 +382,6 @@ class HandController:
     def _judge(self, goal: Goal, now: float) -> tuple[GoalStatus, str] | None:
         """The outcome of the current motion, or None while it goes on."""
         assert self.measured is not None and self.reference is not None
-        goal.last_judged_at = now
         joints, target = goal.phase.index, goal.phase.target
         measured = self.measured[joints]
         error = np.abs(target - measured)

@@ -175,13 +175,13 @@ class CommanderService:
         return sorted(slots, key=lambda s: first[s.link or s.hand])
 
     def _control_loop(self) -> None:
-        """Step every ready hand when its tick is due, in a fixed order; then read the states that came.
+        """When a tick is due: read the states that came, then step every due hand in a fixed order.
 
         Ticks sit on a grid of each hand's period on the monotonic clock, so hands of one rate share
         their ticks; a tick that is late by more than a period is skipped, not caught up. The set-points
-        of the hands one HAL process serves go out as one batch, flushed by the last of them. States
-        are read after sending, so that each hand's set-point leaves at the same offset from the tick
-        whatever arrived meanwhile; a state is thus at most one period older when it is judged.
+        of the hands one HAL process serves go out as one batch, flushed by the last of them. (Reading
+        the states after sending would steady the send time a little, but a motion would then start
+        from a pose one period old: a hand holding an object was seen pulled back into a stall.)
         """
         why_not = make_realtime(self.rt_priority)
         if self.rt_priority:
@@ -209,13 +209,13 @@ class CommanderService:
             due = [s for s in slots if s.next_ns <= now_ns]
             for slot in due:
                 slot.next_ns += slot.period_ns
+            self.states.drain(self._observe)
             now = time.monotonic()
             ticks = [(slot, tick) for slot in due if (tick := self._step(slot, now)) is not None]
             for k, (slot, tick) in enumerate(ticks):
                 last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
                 with slot.lock:
                     self._emit(slot, tick, flush=last_of_link)
-            self.states.drain(self._observe)
 
     def _observe(self, state: HandState, sample: zenoh.Sample) -> None:
         slot = self._by_state_key.get(str(sample.key_expr))
@@ -266,11 +266,12 @@ class CommanderService:
 
     def _grasp(self, goal: GraspGoal, query: zenoh.Query) -> GoalAccepted:
         slot = self._hand_of(query)
-        if not self.presence.is_alive(slot.hand):
-            raise bus.RpcError(ErrorCode.NO_HAL, f"no HAL is alive for hand {slot.hand}")
         assert slot.controller is not None
         if slot.controller.measured is None:  # the HAL's first states may wait for the next tick: read them now
             self.states.drain(self._observe)
+        # A HAL whose states flow is alive, even if news of its liveliness token is still on its way.
+        if not self.presence.is_alive(slot.hand) and slot.stale(time.monotonic()):
+            raise bus.RpcError(ErrorCode.NO_HAL, f"no HAL is alive for hand {slot.hand}")
         with slot.lock:
             setpoints = slot.setpoints
             assert setpoints is not None
