@@ -9,7 +9,7 @@ import threading
 import pytest
 
 from services.commander.service import build_parser
-from zee.realtime import make_realtime, priority_argument
+from zee.realtime import make_realtime, rt_priority
 
 
 def test_priority_zero_asks_nothing_and_out_of_range_is_refused() -> None:
@@ -40,7 +40,7 @@ def test_a_thread_runs_under_sched_fifo_or_says_why_not() -> None:
 @pytest.mark.parametrize("text", ["-1", "100", "ten", "1.5"])
 def test_the_commanders_rt_priority_option_is_checked(text: str) -> None:
     with pytest.raises(argparse.ArgumentTypeError):
-        priority_argument(text)
+        rt_priority(text)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--rt-priority", text])
     assert build_parser().parse_args(["--rt-priority", "20"]).rt_priority == 20

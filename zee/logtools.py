@@ -46,6 +46,7 @@ from mcap.stream_reader import StreamReader
 from schemas.hand import HandInfo
 from schemas.messages import ErrorCode, GoalFeedback, GoalResult, GoalStatus, GraspGoal, HandState, JointSetpoint
 from zee import bus
+from zee.cliargs import non_negative
 from zee.errors import ZeeError
 from zee.recorder import (
     LIVELINESS_CHUNK,
@@ -1149,13 +1150,6 @@ def export_json(paths: Iterable[str | Path], output: str | Path, *, compression:
 # =========================================================================== CLI
 
 
-def _speed(text: str) -> float:
-    value = float(text)
-    if value < 0 or math.isnan(value):
-        raise argparse.ArgumentTypeError("speed must be >= 0 (0 = as fast as possible)")
-    return value
-
-
 def cmd_info(args: argparse.Namespace) -> int:
     info = log_info(args.logs)
     if args.json:
@@ -1274,7 +1268,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
         "Prints a JSON summary on stdout.",
     )
     p.add_argument("logs", nargs="+", metavar="LOG", help=".mcap files or directories (parts in order)")
-    p.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+    p.add_argument("--speed", type=non_negative, default=1.0, metavar="X",
                    help="pacing factor: 2 = twice as fast, 0 = as fast as possible (default 1)")
     p.add_argument("--key", action="append", metavar="KEYEXPR",
                    help="replay only keys inside this key expression, e.g. 'zee/*/state' (repeatable)")

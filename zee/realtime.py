@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["MAX_PRIORITY", "make_realtime", "priority_argument"]
+from zee.cliargs import integer_between
+
+__all__ = ["MAX_PRIORITY", "make_realtime", "rt_priority"]
 
 MAX_PRIORITY = 99
 
@@ -40,14 +42,4 @@ def make_realtime(priority: int) -> str | None:
     return None
 
 
-def priority_argument(text: str) -> int:
-    """argparse type of a ``--rt-priority`` option: an integer 0–99."""
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 0 <= value <= MAX_PRIORITY:
-        raise argparse.ArgumentTypeError(f"a real-time priority is 0 (off) to {MAX_PRIORITY}, not {text!r}")
-    return value
+rt_priority = integer_between(0, MAX_PRIORITY, "a real-time priority (0: off)")  # a --rt-priority option's type

@@ -136,6 +136,7 @@ from schemas.messages import (
     KeyChunk,
 )
 from zee import bus
+from zee.cliargs import positive
 
 __all__ = [
     "GARBAGE_SUFFIX",
@@ -1176,16 +1177,6 @@ def key_space_from_args(args: argparse.Namespace) -> bus.KeySpace:
     return bus.KeySpace(prefix=prefix) if prefix is not None else bus.KeySpace.from_env()
 
 
-def _positive(kind: Callable[[str], float]) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        value = kind(text)
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-        return value
-
-    return parse
-
-
 def cmd_record(args: argparse.Namespace) -> int:
     """``zee record``: record until SIGINT/SIGTERM (or ``--duration``); prints the final status as JSON."""
     try:
@@ -1260,16 +1251,16 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
                    help="directory for the logs (named zee-<UTC time>.mcap), or a .mcap file (default recordings/)")
     p.add_argument("--key", action="append", metavar="KEYEXPR",
                    help="record only these key expressions (repeatable; default <base>/**)")
-    p.add_argument("--duration", type=_positive(float), metavar="S", help="stop after S seconds")
+    p.add_argument("--duration", type=positive, metavar="S", help="stop after S seconds")
     p.add_argument("--paused", action="store_true", help="wait for a zee/@recorder/start query before recording")
-    p.add_argument("--split-size", type=_positive(float), metavar="MB", help="start a new file every MB megabytes")
-    p.add_argument("--split-time", type=_positive(float), metavar="S", help="start a new file every S seconds")
+    p.add_argument("--split-size", type=positive, metavar="MB", help="start a new file every MB megabytes")
+    p.add_argument("--split-time", type=positive, metavar="S", help="start a new file every S seconds")
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd", help="chunk compression")
     p.add_argument("--zstd-level", type=int, default=3, metavar="N",
                    help="zstd level 1..19: lower is faster, higher is smaller (default 3)")
-    p.add_argument("--chunk-size", type=_positive(float), default=256, metavar="KIB",
+    p.add_argument("--chunk-size", type=positive, default=256, metavar="KIB",
                    help="uncompressed chunk size (default 256 KiB)")
-    p.add_argument("--flush-interval", type=_positive(float), default=0.5, metavar="S",
+    p.add_argument("--flush-interval", type=positive, default=0.5, metavar="S",
                    help="close and flush a chunk at least this often: the most a crash loses (default 0.5)")
     p.add_argument("--format", choices=("msgpack", "json"), default="msgpack",
                    help="message encoding in the log: msgpack (the bus bytes, fastest; default; 'zee log export' "

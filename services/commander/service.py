@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,8 +32,9 @@ from schemas.messages import (
 )
 from services.commander.core import HandController, Tick
 from zee import bus
+from zee.cliargs import positive
 from zee.hal import DEFAULT_RATE_HZ, hal_info_key
-from zee.realtime import make_realtime, priority_argument
+from zee.realtime import make_realtime, rt_priority
 
 log = logging.getLogger("zee.commander")
 RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch, per hand
@@ -323,22 +323,15 @@ class CommanderService:
                 item.undeclare()  # type: ignore[attr-defined]
 
 
-def _rate(text: str) -> float:
-    value = float(text)
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"a rate must be a positive number of Hz, not {text!r}")
-    return value
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="zee-commander",
         description="Execute grasp goals for every hand whose model and catalog are on the key space. "
         "Set-points stream to each hand at its HAL's rate (from <hand>/hal/info).",
     )
-    parser.add_argument("--default-rate", type=_rate, default=DEFAULT_RATE_HZ, metavar="HZ",
+    parser.add_argument("--default-rate", type=positive, default=DEFAULT_RATE_HZ, metavar="HZ",
                         help=f"rate for HALs that do not publish their info (default {DEFAULT_RATE_HZ:g})")
-    parser.add_argument("--rt-priority", type=priority_argument, default=0, metavar="N",
+    parser.add_argument("--rt-priority", type=rt_priority, default=0, metavar="N",
                         help="run the control loop under SCHED_FIFO at priority N (1-99; needs root or "
                         "CAP_SYS_NICE): steady set-point periods on a busy machine (default 0: off)")
     return parser

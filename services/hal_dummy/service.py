@@ -11,6 +11,7 @@ import logging
 
 from services.hal_dummy.sim import DummyHand, VirtualObject
 from zee import bus
+from zee.cliargs import positive
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
 from zee.model import HandModel
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("hand", metavar="HAND", help="a bundled hand name, or HAND=URDF,SRDF")
     parser.add_argument("--object", metavar="SPEC", help="virtual object in the hand frame: sphere,R,X,Y,Z or "
                         "box,SX,SY,SZ,X,Y,Z (metres)")
-    parser.add_argument("--rate", type=float, default=DEFAULT_RATE_HZ, help="loop rate in Hz (default 500)")
+    parser.add_argument("--rate", type=positive, default=DEFAULT_RATE_HZ, help="loop rate in Hz (default 500)")
     return parser
 
 

@@ -15,13 +15,13 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from zee import bus
+from zee.cliargs import integer_between, non_negative, positive
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
 from zee.model import HandModel
@@ -45,34 +45,7 @@ def default_hand_dir() -> Path:
     return Path(corpus) / "heri_II"
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value >= 0):
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        value = -1
-    if not 1 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"expected a TCP port 1-65535, got {text!r}")
-    return value
+tcp_port = integer_between(1, 65535, "a TCP port")
 
 
 def build_arg_parser() -> argparse.ArgumentParser:
@@ -89,16 +62,16 @@ def build_arg_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("XBot2 connection (spec §2.2)")
     g.add_argument("--protocol", choices=("tcp", "ipc"), default="ipc", help="transport; zmq_io defaults to ipc")
     g.add_argument("--remote-ip", default="localhost", help="tcp: host running XBot2")
-    g.add_argument("--state-port", type=_port, default=DEFAULT_TCP_PORTS["state"], help="tcp: state stream port")
-    g.add_argument("--cmd-port", type=_port, default=DEFAULT_TCP_PORTS["cmd"], help="tcp: command stream port")
-    g.add_argument("--service-port", type=_port, default=DEFAULT_TCP_PORTS["service"], help="tcp: service port")
+    g.add_argument("--state-port", type=tcp_port, default=DEFAULT_TCP_PORTS["state"], help="tcp: state stream port")
+    g.add_argument("--cmd-port", type=tcp_port, default=DEFAULT_TCP_PORTS["cmd"], help="tcp: command stream port")
+    g.add_argument("--service-port", type=tcp_port, default=DEFAULT_TCP_PORTS["service"], help="tcp: service port")
     g.add_argument("--ipc-state-path", default=DEFAULT_IPC_PATHS["state"], help="ipc: state stream path")
     g.add_argument("--ipc-cmd-path", default=DEFAULT_IPC_PATHS["cmd"], help="ipc: command stream path")
     g.add_argument("--ipc-service-path", default=DEFAULT_IPC_PATHS["service"], help="ipc: service path")
     c = p.add_argument_group("control")
-    c.add_argument("--rate", type=_positive, default=500.0, help="HAL loop rate in Hz")
+    c.add_argument("--rate", type=positive, default=500.0, help="HAL loop rate in Hz")
     c.add_argument(
-        "--watchdog", type=_positive, default=DEFAULT_WATCHDOG_S, help="seconds without set-points before holding"
+        "--watchdog", type=positive, default=DEFAULT_WATCHDOG_S, help="seconds without set-points before holding"
     )
     c.add_argument(
         "--ctrl-mode",
@@ -106,8 +79,8 @@ def build_arg_parser() -> argparse.ArgumentParser:
         default="pos_impedance",
         help="XBot2 control mode sent with every row (pos_impedance = 25)",
     )
-    c.add_argument("--stiffness", type=_non_negative, default=HERI_MOTOR_STIFFNESS, help="Nm/rad sent per motor")
-    c.add_argument("--damping", type=_non_negative, default=0.0, help="Nm·s/rad sent per motor")
+    c.add_argument("--stiffness", type=non_negative, default=HERI_MOTOR_STIFFNESS, help="Nm/rad sent per motor")
+    c.add_argument("--damping", type=non_negative, default=0.0, help="Nm·s/rad sent per motor")
     c.add_argument(
         "--extra-source",
         choices=("model", "xbot2"),
@@ -115,12 +88,12 @@ def build_arg_parser() -> argparse.ArgumentParser:
         help="mimic-follower positions from the hand model's couplings or as XBot2 reports them",
     )
     s = p.add_argument_group("supervision")
-    s.add_argument("--health-period", type=_positive, default=1.0, help="seconds between health calls")
-    s.add_argument("--service-timeout", type=_positive, default=1.0, help="seconds per service call")
+    s.add_argument("--health-period", type=positive, default=1.0, help="seconds between health calls")
+    s.add_argument("--service-timeout", type=positive, default=1.0, help="seconds per service call")
     s.add_argument("--stale-cycles", type=int, default=25, help="cycles without a new state before xbot2_stale")
     s.add_argument(
         "--lost-after",
-        type=_positive,
+        type=positive,
         default=0.5,
         help="seconds without a valid state before xbot2_lost and a reconnect",
     )
