@@ -44,3 +44,15 @@ def test_the_commanders_rt_priority_option_is_checked(text: str) -> None:
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--rt-priority", text])
     assert build_parser().parse_args(["--rt-priority", "20"]).rt_priority == 20
+
+
+def test_zee_passes_options_through_to_its_services(capsys: pytest.CaptureFixture[str]) -> None:
+    """`zee commander --rt-priority 10` must reach the commander's own parser, options first."""
+    from zee import cli
+
+    with pytest.raises(SystemExit) as done:
+        cli.main(["commander", "--help"])
+    assert done.value.code == 0 and "--rt-priority" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as done:
+        cli.main(["hal-dummy", "--rate", "0", "five_finger"])
+    assert done.value.code == 2 and "--rate" in capsys.readouterr().err

@@ -371,6 +371,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
+        return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
     args = build_parser().parse_args(argv)
     run: Callable[[argparse.Namespace], int] = args.run
     try:
