@@ -62,6 +62,9 @@ class DummyHand:
         self.stiffness = self.effort_limit / np.maximum(0.1 * (hand.upper - hand.lower), 1e-6)
         self.names = [j.name for j in hand.joints]
         self._actuated_slots = [self.names.index(n) for n in hand.actuated]
+        # The move that was entirely blocked last step: pushing the same way from the same pose is
+        # blocked again, so holding an object costs no collision query (on mesh hands those cost ms).
+        self._blocked_move: np.ndarray | None = None
         self._build_contact_model(obstacle)
 
     def _build_contact_model(self, obstacle: VirtualObject | None) -> None:
@@ -103,7 +106,9 @@ class DummyHand:
         move = np.clip(reference - self.q, -self.velocity_limit * dt, self.velocity_limit * dt)
         candidate = self.q + move
         blocked = np.zeros(len(self.q), dtype=bool)
-        if np.any(move) and not self._allowed(candidate):
+        if self._blocked_move is not None and np.array_equal(move, self._blocked_move):
+            candidate, blocked = self.q.copy(), move != 0
+        elif np.any(move) and not self._allowed(candidate):
             # Move the actuators one at a time; those whose own move makes contact stay where they are.
             candidate = self.q.copy()
             for i in np.flatnonzero(move):
@@ -111,9 +116,12 @@ class DummyHand:
                 if not self._allowed(candidate):
                     candidate[i] = self.q[i]
                     blocked[i] = True
+        moved = not np.array_equal(candidate, self.q)
+        self._blocked_move = move if np.any(move) and not moved else None
         self.velocity = (candidate - self.q) / dt if dt > 0 else np.zeros_like(self.q)
         self.q = candidate
-        self._colliding = self._collisions(self.q)
+        if moved:
+            self._colliding = self._collisions(self.q)
         limit = self.effort_limit if max_effort is None else np.minimum(self.effort_limit, max_effort)
         self.effort = np.clip(self.stiffness * (reference - self.q), -limit, limit)
         self.stalled = [self.hand.actuated[i] for i in np.flatnonzero(blocked)]
