@@ -40,6 +40,7 @@ log = logging.getLogger("zee.commander")
 RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch, per hand
 STALE_S = 0.1  # no state for this long (and 5 periods at least): stop streaming to that hand
 STALE_PERIODS = 5
+FIRST_STATE_WAIT_S = 0.5  # a grasp for a live HAL not heard from yet waits this long for its first state
 
 
 @dataclass
@@ -267,8 +268,7 @@ class CommanderService:
     def _grasp(self, goal: GraspGoal, query: zenoh.Query) -> GoalAccepted:
         slot = self._hand_of(query)
         assert slot.controller is not None
-        if slot.controller.measured is None:  # the HAL's first states may wait for the next tick: read them now
-            self.states.drain(self._observe)
+        self._await_first_state(slot)
         # A HAL whose states flow is alive, even if news of its liveliness token is still on its way.
         if not self.presence.is_alive(slot.hand) and slot.stale(time.monotonic()):
             raise bus.RpcError(ErrorCode.NO_HAL, f"no HAL is alive for hand {slot.hand}")
@@ -281,6 +281,22 @@ class CommanderService:
         key = self.space.hand(slot.hand).goal_request(accepted.goal_id)
         self.session.put(key, bus.encode_payload(goal)[0], encoding=bus.MSGPACK)
         return GoalAccepted(accepted.goal_id)
+
+    def _await_first_state(self, slot: HandSlot) -> None:
+        """If no state came yet from the hand's HAL: read them now, and wait a little for one if it is alive.
+
+        Just after this commander or the HAL (re)started, the HAL may still be learning of the state
+        subscription: a goal sent then would otherwise be refused with no_hal.
+        """
+        assert slot.controller is not None
+        deadline = time.monotonic() + FIRST_STATE_WAIT_S
+        while slot.controller.measured is None:
+            self.states.drain(self._observe)
+            if slot.controller.measured is not None or not self.presence.is_alive(slot.hand):
+                return
+            if time.monotonic() >= deadline:
+                return
+            time.sleep(0.005)
 
     def _cancel(self, request: CancelRequest, query: zenoh.Query) -> GoalResult:
         slot = self._hand_of(query)
