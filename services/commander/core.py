@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from schemas import ActionCatalog, HandInfo, PinchLoose, PinchTight
-from schemas.catalog import Timed
+from schemas.catalog import Action, Timed
 from schemas.messages import (
     ErrorCode,
     Fault,
@@ -41,6 +41,8 @@ TOLERANCE_FRACTION = 0.005  # of the joint range
 APERTURE_SLACK = 1e-3  # m: a hair beyond the open gap still means "open", below the closest means "closed"
 PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance / duration
 SUCCESS = (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
+NONE = np.zeros(0)  # the motion arrays of a goal that has not moved yet
+NONE.flags.writeable = False
 
 
 def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -109,10 +111,10 @@ class Goal:
     stage: str = "before"  # before | moving | after
     stage_since: float = 0.0
     # The motion of the current phase:
-    start: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    delta: np.ndarray = field(default_factory=lambda: np.zeros(0))  # target - start
+    start: np.ndarray = field(default_factory=lambda: NONE)  # replaced, never written in place
+    delta: np.ndarray = field(default_factory=lambda: NONE)  # target - start
     duration: float = 0.0
-    tolerance: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    tolerance: np.ndarray = field(default_factory=lambda: NONE)
     best_error: float = math.inf
     last_progress_at: float = 0.0
     samples_without_progress: int = 0
@@ -173,8 +175,8 @@ class HandController:
         return f"{self.hand}-{time.time_ns():x}-{self._goal_count}"
 
     def _phase(self, name: str, elements: list[str], closure: float | None, aperture: float | None,
-               wait_before: float = 0.0, wait_after: float = 0.0) -> Phase:
-        action = self.actions.resolve(name, elements)
+               wait_before: float = 0.0, wait_after: float = 0.0, action: Action | None = None) -> Phase:
+        action = action or self.actions.resolve(name, elements)
         if isinstance(action, Timed):
             raise RpcError(ErrorCode.BAD_REQUEST, f"'{name}': a timed action cannot be a step of another")
         if aperture is not None:
@@ -196,7 +198,8 @@ class HandController:
         """The phases of a goal; RpcError when the request cannot be served."""
         action = self.actions.resolve(request.action, list(request.elements))
         if not isinstance(action, Timed):
-            return [self._phase(request.action, list(request.elements), request.closure, request.aperture)]
+            return [self._phase(request.action, list(request.elements), request.closure, request.aperture,
+                                action=action)]
         if request.aperture is not None:
             raise RpcError(ErrorCode.BAD_REQUEST, f"'{action.name}' is timed: give a closure, not an aperture")
         scale = (request.closure if request.closure is not None else 100.0) / 100.0
