@@ -577,8 +577,9 @@ def call(
             er = decode_payload(data, ErrorReply, err.encoding)
         except (msgspec.DecodeError, msgspec.ValidationError):
             text = data.decode("utf-8", "replace")
-            if reply.replier_id is None and text == "Timeout":
-                # Zenoh itself ends a query that nobody finished in time with this local error.
+            if "timeout" in text.lower() or time.monotonic() - start >= 0.9 * timeout:
+                # Zenoh itself ends a query that nobody finished in time with a local error (its text
+                # and replier id vary: one CI run saw neither "Timeout" nor a None replier id).
                 raise RpcError(ErrorCode.TIMEOUT, f"no reply on {key} within {timeout:g} s") from None
             raise RpcError(ErrorCode.INTERNAL, f"non-zee error reply on {key}: {text}") from None
         raise RpcError(er.code, er.message)
