@@ -627,31 +627,36 @@ class KeyCache:
     of the session unless the key is declared on the receiving side, where its routes are then
     cached: for a stream of small samples that matching is most of the receive cost (measured:
     7.0 µs a sample undeclared, 1.6 µs declared, 64 streams at 500 Hz). At most ``limit`` keys
-    are declared, so a flood of made-up keys cannot grow it without bound.
+    are declared, so a flood of made-up keys cannot grow it without bound. Safe from any thread.
     """
 
     def __init__(self, session: zenoh.Session, limit: int = 10_000) -> None:
         self._session = session
         self._limit = limit
         self._declared: dict[str, zenoh.KeyExpr] = {}
+        self._lock = threading.Lock()  # taken only to add a key: the lookup of a known one is lock-free
 
     def see(self, key: str) -> None:
-        if key in self._declared or len(self._declared) >= self._limit:
+        if key in self._declared:
             return
-        try:
-            self._declared[key] = self._session.declare_keyexpr(key)
-        except zenoh.ZError:  # closing session, or not a concrete key: nothing to cache
-            self._declared[key] = zenoh.KeyExpr(key)
+        with self._lock:
+            if key in self._declared or len(self._declared) >= self._limit:
+                return
+            try:
+                self._declared[key] = self._session.declare_keyexpr(key)
+            except zenoh.ZError:  # closing session, or not a concrete key: nothing to cache
+                self._declared[key] = zenoh.KeyExpr(key)
 
     def declared(self) -> list[str]:
         """The keys declared so far, in the order they came."""
         return list(self._declared)
 
     def close(self) -> None:
-        for key in self._declared.values():
-            with contextlib.suppress(zenoh.ZError):
-                self._session.undeclare(key)
-        self._declared.clear()
+        with self._lock:
+            for key in self._declared.values():
+                with contextlib.suppress(zenoh.ZError):
+                    self._session.undeclare(key)
+            self._declared.clear()
 
 
 class TypedSubscriber(Generic[T]):

@@ -26,9 +26,8 @@ from typing import TypeVar
 import msgspec
 import zenoh
 
-from schemas.messages import HalInfo
 from zee import bus
-from zee.hal import HAL_INFO_SUFFIX
+from zee.hal import HAL_INFO_SUFFIX, query_hal_infos
 
 __all__ = [
     "HandRow",
@@ -137,19 +136,6 @@ def alive_services(
     return found
 
 
-def _hal_infos(session: zenoh.Session, space: bus.KeySpace, timeout: float) -> dict[str, HalInfo]:
-    infos: dict[str, HalInfo] = {}
-    for reply in session.get(space.all_hands(HAL_INFO_SUFFIX), encoding=bus.MSGPACK, timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            info = bus.decode_payload(reply.ok.payload.to_bytes(), HalInfo, reply.ok.encoding)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            continue
-        infos[info.hand] = info
-    return infos
-
-
 def _catalog_sizes(session: zenoh.Session, space: bus.KeySpace, timeout: float) -> dict[str, int]:
     sizes: dict[str, int] = {}
     for reply in session.get(space.all_hands("catalog"), encoding=bus.MSGPACK, timeout=timeout):
@@ -182,7 +168,7 @@ def list_hands(
     try:
         time.sleep(window_s)
         alive = alive_services(session, space, timeout)
-        infos = _hal_infos(session, space, timeout)
+        infos = query_hal_infos(session, space.all_hands(HAL_INFO_SUFFIX), timeout)
         catalogs = _catalog_sizes(session, space, timeout)
     finally:
         meter.close()

@@ -46,6 +46,7 @@ __all__ = [
     "Reference",
     "Sensed",
     "hal_info_key",
+    "query_hal_infos",
 ]
 
 log = logging.getLogger("zee.hal")
@@ -64,6 +65,22 @@ def hal_info_key(keys: bus.HandKeys) -> str:
     and the description is only fetched by those who ask (``zee ls``).
     """
     return f"{keys.base}/{HAL_INFO_SUFFIX}"
+
+
+def query_hal_infos(session: zenoh.Session, key: str, timeout: float) -> dict[str, HalInfo]:
+    """hand -> HalInfo of every HAL answering on ``key`` (one hand's ``hal/info``, or a pattern over
+    hands). Unreadable replies are logged and skipped."""
+    infos: dict[str, HalInfo] = {}
+    for reply in session.get(key, encoding=bus.MSGPACK, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            info = bus.decode_payload(reply.ok.payload.to_bytes(), HalInfo, reply.ok.encoding)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            log.warning("unreadable HAL info on %s: %s", reply.ok.key_expr, e)
+            continue
+        infos[info.hand] = info
+    return infos
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,6 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-import msgspec
 import zenoh
 
 from schemas import ActionCatalog, HandInfo
@@ -27,13 +26,12 @@ from schemas.messages import (
     GoalAccepted,
     GoalResult,
     GraspGoal,
-    HalInfo,
     HandState,
 )
 from services.commander.core import HandController, Tick
 from zee import bus
 from zee.cliargs import positive
-from zee.hal import DEFAULT_RATE_HZ, hal_info_key
+from zee.hal import DEFAULT_RATE_HZ, hal_info_key, query_hal_infos
 from zee.realtime import make_realtime, rt_priority
 
 log = logging.getLogger("zee.commander")
@@ -144,14 +142,8 @@ class CommanderService:
         """
         key = hal_info_key(self.space.hand(hand))
         for attempt in range(3):
-            for reply in self.session.get(key, encoding=bus.MSGPACK, timeout=1.0):
-                if reply.ok is None:
-                    continue
-                try:
-                    info = bus.decode_payload(reply.ok.payload.to_bytes(), HalInfo, reply.ok.encoding)
-                except (msgspec.DecodeError, msgspec.ValidationError) as e:
-                    log.warning("%s: unreadable HAL info: %s", hand, e)
-                    return
+            info = query_hal_infos(self.session, key, timeout=1.0).get(hand)
+            if info is not None:
                 slot = self.slot(hand)
                 with slot.lock:
                     slot.period_ns = round(1e9 / info.rate_hz)
