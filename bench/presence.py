@@ -19,7 +19,8 @@ import zenoh
 
 from zee import bus
 
-KEY = "bench/*/alive/hal"
+SPACE = bus.KeySpace(root="bench")  # apart from any zee running on the machine
+KEY = SPACE.all_alive("hal")
 
 
 def config(listen: list[str], connect: list[str]) -> zenoh.Config:
@@ -30,7 +31,7 @@ def config(listen: list[str], connect: list[str]) -> zenoh.Config:
 
 def child_tokens(port: int, lo: int, hi: int) -> None:
     with zenoh.open(config([bus.loopback(0)], [bus.loopback(port)])) as s:
-        tokens = [s.liveliness().declare_token(f"bench/h{i}/alive/hal") for i in range(lo, hi)]
+        tokens = [s.liveliness().declare_token(SPACE.hand(f"h{i}").alive("hal")) for i in range(lo, hi)]
         print("READY", flush=True)
         sys.stdin.read()  # until the parent closes our stdin
         for t in tokens:

@@ -51,11 +51,13 @@ import zenoh  # noqa: E402
 from bench._load import MachineLoad  # noqa: E402
 from schemas.messages import MSGPACK_ENCODER, HandState, msgpack_decoder  # noqa: E402
 from zee import bus  # noqa: E402
-from zee.recorder import Empty, RecorderStatus, recorder_key  # noqa: E402
+from zee.recorder import Empty, RecorderStatus  # noqa: E402
 
 PY = sys.executable
 JOINTS = [f"j{i}" for i in range(16)]
 KEYS_PER_STEP = 8
+SPACE = bus.KeySpace()
+CONTROL_KEY = SPACE.hand("ctl").state  # the control stream whose latency is measured
 
 
 # =========================================================================== child roles
@@ -70,7 +72,7 @@ def role_publish(args: argparse.Namespace) -> None:
     cc = zenoh.CongestionControl.BLOCK if args.cc == "block" else zenoh.CongestionControl.DROP
     rng = random.Random(1)
     with _session(None, args.connect) as s:
-        keys = [f"zee/{args.tag}h{k}/state" for k in range(args.keys)]
+        keys = [SPACE.hand(f"{args.tag}h{k}").state for k in range(args.keys)]
         pubs = [s.declare_publisher(k, encoding=bus.MSGPACK, congestion_control=cc) for k in keys]
         # Sensor-like values: every number changes every sample (compression and float formatting see real
         # work), drawn from a pool larger than a chunk so zstd cannot exploit repeats.
@@ -112,7 +114,7 @@ def role_null(args: argparse.Namespace) -> None:
         count[0] += 1
 
     with _session(args.listen, args.connect) as s:
-        sub = s.declare_subscriber("zee/**", cb)
+        sub = s.declare_subscriber(SPACE.all, cb)
         time.sleep(0.5 if args.connect else 0)  # joined a mesh: let the subscription propagate
         print("ready", flush=True)
         sys.stdin.read()
@@ -130,7 +132,7 @@ def role_latency_sub(args: argparse.Namespace) -> None:
         lat.append(now - dec.decode(sample.payload.to_bytes()).stamp_ns)
 
     with _session(args.listen, args.connect) as s:
-        sub = s.declare_subscriber("zee/ctl/state", cb)
+        sub = s.declare_subscriber(CONTROL_KEY, cb)
         print("ready", flush=True)
         sys.stdin.read()
         sub.undeclare()
@@ -140,7 +142,7 @@ def role_latency_sub(args: argparse.Namespace) -> None:
 def role_latency_pub(args: argparse.Namespace) -> None:
     """1 kHz control stream on ``zee/ctl/state`` (a HAL's rate class), paced by sleep like the HAL loop."""
     with _session(None, args.connect) as s:
-        pub = bus.MsgPublisher(s, "zee/ctl/state")
+        pub = bus.MsgPublisher(s, CONTROL_KEY)
         st = HandState(hand="ctl", seq=0, stamp_ns=0, names=JOINTS, position=[0.0] * 16, velocity=[0.0] * 16,
                        effort=[0.0] * 16)
         time.sleep(args.settle)
@@ -191,7 +193,7 @@ def raw_writer_rate(tmp: Path, messages: int = 300_000) -> float:
         w = Writer(f, compression=CompressionType.ZSTD)
         w.start(profile="zee", library="bench")
         sid = w.register_schema("HandState", "jsonschema", json_schema(HandState))
-        channels = [w.register_channel(f"zee/rawh{k}/state", "msgpack", sid) for k in range(KEYS_PER_STEP)]
+        channels = [w.register_channel(SPACE.hand(f"rawh{k}").state, "msgpack", sid) for k in range(KEYS_PER_STEP)]
         for i in range(messages):
             now = time.time_ns()
             w.add_message(channels[i % KEYS_PER_STEP], log_time=now, data=payloads[i & 1023], publish_time=now,
@@ -247,7 +249,7 @@ class RecorderProc:
                 time.sleep(0.2)
 
     def status(self) -> RecorderStatus:
-        return bus.call(self.control, recorder_key(bus.KeySpace(), "status"), Empty(), RecorderStatus, timeout=5.0)
+        return bus.call(self.control, SPACE.recorder("status"), Empty(), RecorderStatus, timeout=5.0)
 
     def wait_drained(self, expected: int, timeout: float = 60.0) -> float:
         """Seconds until the recorder holds ``expected`` messages (inf on timeout)."""

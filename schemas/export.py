@@ -22,11 +22,13 @@ from schemas.custom import (
 )
 from schemas.hand import HandInfo
 from schemas.messages import MESSAGE_TYPES
+from schemas.recorder import RECORDER_TYPES
 from schemas.sim import SIM_TYPES
 
 JSON_DIR = Path(__file__).parent / "json"
 TOP_LEVEL: list[type] = [HandInfo, ActionCatalog, ListRequest, ActionListing, DefinitionFile, DefinitionRequest,
-                         Defined, UndefineRequest, Undefined, DescribeRequest, Described, *MESSAGE_TYPES, *SIM_TYPES]
+                         Defined, UndefineRequest, Undefined, DescribeRequest, Described, *MESSAGE_TYPES, *SIM_TYPES,
+                         *RECORDER_TYPES]
 
 
 # Rules msgspec cannot state from the field types alone, added to the type's definition in the schema.

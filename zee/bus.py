@@ -3,7 +3,7 @@
 * Session configs: :func:`peer_config`, :func:`client_config`, :func:`router_config`,
   :func:`session_config` (file / environment overrides) and :func:`open_session`, a context
   manager that always closes the session (an open session hangs the interpreter at exit).
-* Key space (DESIGN §7): :class:`KeySpace` and :class:`HandKeys`.
+* Key space (DESIGN §7): :class:`KeySpace` and :class:`HandKeys`, defined in :mod:`zee.keys`.
 * Queryables: :func:`rpc_handler` / :func:`declare_rpc` decode msgpack or JSON requests, turn
   failures into :class:`~schemas.messages.ErrorReply` error replies and never raise into Zenoh;
   :func:`call` is the matching client and raises :class:`RpcError`.
@@ -36,7 +36,6 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from types import FrameType
 from typing import Any, Generic, Literal, TypeVar
 
@@ -46,7 +45,6 @@ import zenoh.ext
 
 from schemas.messages import (
     JSON_ENCODER,
-    KEY_CHUNK_RE,
     MSGPACK_ENCODER,
     ErrorCode,
     ErrorReply,
@@ -55,12 +53,24 @@ from schemas.messages import (
 )
 from zee import credentials
 from zee.errors import ZeeError
+from zee.keys import (  # the key space lives in zee.keys; re-exported here, where every service has always found it
+    DEFAULT_ROOT,
+    ENV_PREFIX,
+    RPC_NAMES,
+    HandKeys,
+    InvalidHandId,
+    InvalidKeyChunk,
+    KeySpace,
+    validate_chunk,
+    validate_hand_id,
+)
 from zee.provenance import source_of
 
 __all__ = [
     "DEFAULT_LEASE_MS",
     "DEFAULT_PORT",
     "DEFAULT_ROOT",
+    "ENV_PREFIX",
     "JSON",
     "MSGPACK",
     "RPC_NAMES",
@@ -107,7 +117,6 @@ log = logging.getLogger("zee.bus")
 T = TypeVar("T")
 Req = TypeVar("Req")
 
-DEFAULT_ROOT = "zee"
 DEFAULT_PORT = 7447  # Zenoh's well-known port: the embedded seed peer listens here
 # Zenoh's 10 s default lease hides a hung HAL for 10 s. Measured with bench/lease.py (2 cores, busy
 # processes beside it, load 14-18, 4 min each): 1 s lost a live HAL's token 3 times, 1.5 s never, and
@@ -119,7 +128,6 @@ ENV_CONFIG = "ZEE_ZENOH_CONFIG"
 ENV_MODE = "ZEE_MODE"
 ENV_CONNECT = "ZEE_CONNECT"
 ENV_LISTEN = "ZEE_LISTEN"
-ENV_PREFIX = "ZEE_PREFIX"
 ENV_AUTH = "ZEE_AUTH"
 _SESSION_ENV = (ENV_CONFIG, ENV_MODE, ENV_CONNECT, ENV_LISTEN)
 
@@ -314,130 +322,6 @@ def open_session(
         yield session
     finally:
         session.close()
-
-
-# =========================================================================== key space
-
-RPC_NAMES = ("grasp", "cancel", "define", "undefine", "list", "describe")
-
-
-class InvalidKeyChunk(ValueError):
-    """A name that must be exactly one Zenoh key chunk is not."""
-
-
-class InvalidHandId(InvalidKeyChunk):
-    pass
-
-
-def validate_chunk(value: str, what: str = "name") -> str:
-    """Return ``value`` if it is one key chunk (non-empty, no ``/ * $ # ?`` or whitespace)."""
-    if not isinstance(value, str) or not KEY_CHUNK_RE.match(value) or len(value) > 128:
-        raise InvalidKeyChunk(f"invalid {what} {value!r}: need one key chunk without / * $ # ? or spaces")
-    return value
-
-
-def validate_hand_id(hand: str) -> str:
-    """Return ``hand`` if it is a valid hand id, else raise :class:`InvalidHandId`."""
-    try:
-        return validate_chunk(hand, "hand id")
-    except InvalidKeyChunk as e:
-        raise InvalidHandId(str(e)) from None
-
-
-def _validate_prefix(prefix: str) -> str:
-    prefix = prefix.strip("/")
-    for chunk in prefix.split("/") if prefix else ():
-        validate_chunk(chunk, "key prefix chunk")
-    return prefix
-
-
-@dataclass(frozen=True)
-class HandKeys:
-    """Every key of one hand (DESIGN §7). Build through :meth:`KeySpace.hand`."""
-
-    base: str  # "<prefix>/<root>/<hand>"
-    hand: str
-
-    @property
-    def model(self) -> str:
-        return f"{self.base}/model"
-
-    @property
-    def catalog(self) -> str:
-        return f"{self.base}/catalog"
-
-    @property
-    def state(self) -> str:
-        return f"{self.base}/state"
-
-    @property
-    def setpoint(self) -> str:
-        return f"{self.base}/setpoint"
-
-    def goal_feedback(self, goal_id: str) -> str:
-        return f"{self.base}/goal/{validate_chunk(goal_id, 'goal id')}/feedback"
-
-    def goal_request(self, goal_id: str) -> str:
-        """Where the commander publishes each accepted goal, so that logs hold what was asked."""
-        return f"{self.base}/goal/{validate_chunk(goal_id, 'goal id')}/request"
-
-    def goal_result(self, goal_id: str) -> str:
-        return f"{self.base}/goal/{validate_chunk(goal_id, 'goal id')}/result"
-
-    @property
-    def goals(self) -> str:
-        """Pattern matching the feedback and result of every goal of this hand."""
-        return f"{self.base}/goal/**"
-
-    def rpc(self, name: str) -> str:
-        if name not in RPC_NAMES:
-            raise ValueError(f"unknown rpc {name!r}; expected one of {', '.join(RPC_NAMES)}")
-        return f"{self.base}/rpc/{name}"
-
-    def alive(self, service: str) -> str:
-        return f"{self.base}/alive/{validate_chunk(service, 'service name')}"
-
-    @property
-    def all(self) -> str:
-        """Pattern matching every key of this hand."""
-        return f"{self.base}/**"
-
-
-@dataclass(frozen=True)
-class KeySpace:
-    """The zee key space: ``[<prefix>/]<root>/<hand>/...``."""
-
-    root: str = DEFAULT_ROOT
-    prefix: str = ""
-
-    def __post_init__(self) -> None:
-        validate_chunk(self.root, "key root")
-        object.__setattr__(self, "prefix", _validate_prefix(self.prefix))
-
-    @classmethod
-    def from_env(cls, env: Mapping[str, str] | None = None) -> KeySpace:
-        """The key space with the deployment prefix from ``ZEE_PREFIX`` (default none)."""
-        env = os.environ if env is None else env
-        return cls(prefix=env.get(ENV_PREFIX, ""))
-
-    @property
-    def base(self) -> str:
-        return f"{self.prefix}/{self.root}" if self.prefix else self.root
-
-    def hand(self, hand: str) -> HandKeys:
-        return HandKeys(f"{self.base}/{validate_hand_id(hand)}", hand)
-
-    def all_hands(self, suffix: str = "**") -> str:
-        """Pattern over every hand, e.g. ``all_hands("alive/hal")`` -> ``zee/*/alive/hal``."""
-        return f"{self.base}/*/{suffix}"
-
-    def split(self, key: str) -> tuple[str, str] | None:
-        """``"zee/h1/alive/hal"`` -> ``("h1", "alive/hal")``; None if the key is outside the space."""
-        head = self.base + "/"
-        if not key.startswith(head):
-            return None
-        hand, _, rest = key[len(head) :].partition("/")
-        return (hand, rest) if hand else None
 
 
 # =========================================================================== payload codec
@@ -891,7 +775,7 @@ class PresenceWatcher:
         self._alive: set[str] = set()
         self._cond = threading.Condition()
         self._sub = session.liveliness().declare_subscriber(
-            self.space.all_hands(f"alive/{self.service}"), self._on_sample, history=True
+            self.space.all_alive(self.service), self._on_sample, history=True
         )
 
     def _on_sample(self, sample: zenoh.Sample) -> None:

@@ -35,7 +35,8 @@ from zee.cliargs import (
     open_session_from_args,
 )
 from zee.discovery import Unreachable, wait_alive, wait_served
-from zee.hal import HAL_INFO_SUFFIX, query_hal_infos
+from zee.hal import query_hal_infos
+from zee.keys import ALIVE, CATALOG, HAL_INFO, STATE
 
 __all__ = [
     "HandRow",
@@ -96,7 +97,7 @@ class _StateMeter:
         self._first: dict[str, int] = {}
         self._last: dict[str, int] = {}
         self._stamp: dict[str, int] = {}
-        self._sub = session.declare_subscriber(space.all_hands("state"), self._on_sample)
+        self._sub = session.declare_subscriber(space.all_hands(STATE), self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         now = time.monotonic_ns()
@@ -168,8 +169,8 @@ def _by_hand(keys: set[str], space: bus.KeySpace) -> dict[str, set[str]]:
     found: dict[str, set[str]] = {}
     for key in keys:
         parts = space.split(key)
-        if parts is not None and parts[1].startswith("alive/"):
-            found.setdefault(parts[0], set()).add(parts[1].removeprefix("alive/"))
+        if parts is not None and parts[1].startswith(f"{ALIVE}/"):
+            found.setdefault(parts[0], set()).add(parts[1].removeprefix(f"{ALIVE}/"))
     return found
 
 
@@ -178,7 +179,7 @@ def alive_services(
 ) -> dict[str, set[str]]:
     """hand -> names of the services whose ``alive`` token is present now."""
     space = space or bus.KeySpace.from_env()
-    tokens = _Tokens(session, space.all_hands("alive/*"))
+    tokens = _Tokens(session, space.all_alive())
     try:
         return _by_hand(tokens.settle(timeout), space)
     finally:
@@ -187,11 +188,11 @@ def alive_services(
 
 def _catalog_sizes(session: zenoh.Session, space: bus.KeySpace, timeout: float) -> dict[str, int]:
     sizes: dict[str, int] = {}
-    for reply in session.get(space.all_hands("catalog"), encoding=bus.MSGPACK, timeout=timeout):
+    for reply in session.get(space.all_hands(CATALOG), encoding=bus.MSGPACK, timeout=timeout):
         if reply.ok is None:
             continue
         parts = space.split(str(reply.ok.key_expr))
-        if parts is None or parts[1] != "catalog":
+        if parts is None or parts[1] != CATALOG:
             continue
         try:
             sizes[parts[0]] = len(_decode(reply.ok.payload.to_bytes(), _CatalogSize, reply.ok.encoding).actions)
@@ -214,11 +215,11 @@ def list_hands(
     """
     space = space or bus.KeySpace.from_env()
     meter = _StateMeter(session, space)
-    tokens = _Tokens(session, space.all_hands("alive/*"))
+    tokens = _Tokens(session, space.all_alive())
     try:
         time.sleep(window_s)
         alive = _by_hand(tokens.settle(timeout), space)
-        infos = query_hal_infos(session, space.all_hands(HAL_INFO_SUFFIX), timeout)
+        infos = query_hal_infos(session, space.all_hands(HAL_INFO), timeout)
         catalogs = _catalog_sizes(session, space, timeout)
     finally:
         tokens.close()
@@ -252,7 +253,7 @@ def check_alive(
     """The hands on which ``service`` has its liveliness token alive (only ``hand``, if given)."""
     space = space or bus.KeySpace.from_env()
     bus.validate_chunk(service, "service name")
-    key = space.hand(hand).alive(service) if hand else space.all_hands(f"alive/{service}")
+    key = space.hand(hand).alive(service) if hand else space.all_alive(service)
     tokens = _Tokens(session, key)
     try:
         return sorted(_by_hand(tokens.settle(timeout), space))
@@ -330,7 +331,7 @@ def _health(args: argparse.Namespace) -> int:
         else:
             space = bus.KeySpace.from_env()
             bus.validate_chunk(args.service, "service name")
-            key = space.hand(args.hand).alive(args.service) if args.hand else space.all_hands(f"alive/{args.service}")
+            key = space.hand(args.hand).alive(args.service) if args.hand else space.all_alive(args.service)
             ok = wait_alive(session, key, args.timeout)
             what = f"{args.service} of hand {args.hand}" if args.hand else f"{args.service} (any hand)"
     where = "" if ok else f" after {args.timeout:g} s ({endpoint_text(args)})"

@@ -35,6 +35,7 @@ import zenoh
 
 from schemas.messages import BlockedBy, Fault, FaultCode, HalInfo, HandState, JointSetpoint
 from zee import bus
+from zee.keys import HAL_INFO
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import source_of
 
@@ -57,7 +58,7 @@ DEFAULT_RATE_HZ = 500.0
 DEFAULT_WATCHDOG_S = 0.25  # >100 missed set-points at 500 Hz: the commander has stopped or died
 
 
-HAL_INFO_SUFFIX = "hal/info"
+HAL_INFO_SUFFIX = HAL_INFO  # kept for importers of zee.hal
 
 
 def hal_info_key(keys: bus.HandKeys) -> str:
@@ -66,7 +67,7 @@ def hal_info_key(keys: bus.HandKeys) -> str:
     A queryable rather than a second liveliness token: ``alive/hal`` stays the one presence key,
     and the description is only fetched by those who ask (``zee ls``).
     """
-    return f"{keys.base}/{HAL_INFO_SUFFIX}"
+    return keys.hal_info
 
 
 def query_hal_infos(session: zenoh.Session, key: str, timeout: float) -> dict[str, HalInfo]:

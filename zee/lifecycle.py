@@ -84,7 +84,7 @@ def claim(session: zenoh.Session, space: bus.KeySpace, hand: str | None, service
     every hand): raise :class:`AlreadyServed` naming the one alive, once the mesh has settled so that a
     service on it is known; with ``standby``, wait until it is gone instead (or until ``stop`` is set)."""
     settle(session)
-    key = space.hand(hand).alive(service) if hand else space.all_hands(f"alive/{service}")
+    key = space.hand(hand).alive(service) if hand else space.all_alive(service)
     hands = _alive_hands(session, space, key)
     # The token of one that was just killed lives on for a lease: give it that long to go.
     deadline = time.monotonic() + 1.5 * bus.DEFAULT_LEASE_MS / 1000

@@ -828,7 +828,7 @@ def replay_goals_against_dummy(
         def on_request(sample: zenoh.Sample) -> None:
             arrivals.setdefault(str(sample.key_expr).split("/")[-2], time.monotonic_ns())
 
-        sub = session.declare_subscriber(f"{keys.base}/goal/*/request", on_request)
+        sub = session.declare_subscriber(keys.goal_requests, on_request)
         measured: dict[str, float] = {}  # the dummy's latest positions
 
         def on_state(st: HandState, _sample: zenoh.Sample) -> None:
@@ -1225,8 +1225,7 @@ def recorded_hands(paths: Iterable[str | Path], keys: Sequence[str] | None = Non
 
 
 def _space_of(base: str) -> bus.KeySpace:
-    prefix, _, root = base.rpartition("/")
-    return bus.KeySpace(root=root, prefix=prefix)
+    return bus.KeySpace.from_base(base)
 
 
 def live_hands(session: zenoh.Session, hands: dict[str, set[str]], timeout: float = 2.0) -> list[str]:

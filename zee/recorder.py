@@ -115,8 +115,8 @@ from schemas.messages import (
     GraspGoal,
     HandState,
     JointSetpoint,
-    KeyChunk,
 )
+from schemas.recorder import Empty, LivelinessChange, RecorderStatus, RecordRequest
 from zee import bus
 from zee.cliargs import (  # the session options are every command's; re-exported for zee.logtools
     add_session_arguments,
@@ -126,6 +126,7 @@ from zee.cliargs import (  # the session options are every command's; re-exporte
     positive,
     session_config_from_args,
 )
+from zee.keys import CATALOG, LIVELINESS_CHUNK, MODEL, KeySpace, message_type
 
 __all__ = [
     "GARBAGE_SUFFIX",
@@ -159,67 +160,13 @@ log = logging.getLogger("zee.recorder")
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 GARBAGE_SUFFIX = "/@garbage"
-LIVELINESS_CHUNK = "@liveliness"
-LIVELINESS_TOPIC = f"{bus.DEFAULT_ROOT}/{LIVELINESS_CHUNK}"
-RECORDER_CHUNK = "@recorder"
+LIVELINESS_TOPIC = KeySpace().liveliness_topic
 RAW_ENCODING = "application/octet-stream"
 PROFILE = "zee"
 FORMAT_VERSION = "1"
 
 StoreFormat = Literal["json", "msgpack"]
 Compression = Literal["zstd", "lz4", "none"]
-
-# =========================================================================== messages of the recorder
-
-
-class LivelinessChange(msgspec.Struct, forbid_unknown_fields=True):
-    """A liveliness token appeared (``alive``) or vanished, recorded on ``zee/@liveliness``."""
-
-    key: str
-    alive: bool
-    hand: str | None = None
-    service: str | None = None
-
-
-class RecordRequest(msgspec.Struct, forbid_unknown_fields=True):
-    """Request of ``zee/@recorder/start``: ``name`` is a file stem inside the recorder's directory."""
-
-    name: KeyChunk | None = None
-
-
-class Empty(msgspec.Struct, forbid_unknown_fields=True):
-    """Request of ``zee/@recorder/stop`` and ``status``."""
-
-
-class RecorderStatus(msgspec.Struct, forbid_unknown_fields=True):
-    """Reply of every ``zee/@recorder/*`` queryable, and the last line ``zee record`` prints.
-
-    ``dropped``: samples the recorder did not keep: the queue was full (``queue_size`` samples or
-    ``queue_bytes`` bytes), a key beyond the key limit, still queued when a stop's drain time
-    ran out, or arrived after a write failed; ``lost``: gaps in the ``seq`` of state and set-point
-    streams as received (anything lost anywhere before the recorder). ``stopped_reason``: why the
-    recording ended by itself (a full disk, a failed write); None otherwise. ``queue_bytes``: bytes
-    (payloads + bookkeeping) waiting for the writer. ``pruned``: old logs deleted to stay within the budget.
-    """
-
-    recording: bool
-    path: str | None = None
-    files: list[str] = []
-    started_ns: int | None = None
-    messages: int = 0
-    garbage: int = 0
-    dropped: int = 0
-    lost: int = 0
-    queue: int = 0
-    queue_max: int = 0
-    bytes: int = 0
-    channels: int = 0
-    errors: int = 0
-    last_error: str | None = None
-    stopped_reason: str | None = None
-    queue_bytes: int = 0
-    pruned: list[str] = []
-
 
 # =========================================================================== key -> type, schemas
 
@@ -231,37 +178,11 @@ MESSAGE_TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {
 _SEQ_TYPES = (HandState, JointSetpoint)
 _STAMP_TYPES = (HandState, JointSetpoint, GoalFeedback, GoalResult)
 _LATCHED_TYPES = (HandInfo, ActionCatalog)
-_SUFFIX_TYPES: dict[str, type[msgspec.Struct]] = {
-    "state": HandState,
-    "setpoint": JointSetpoint,
-    "model": HandInfo,
-    "catalog": ActionCatalog,
-}
-_GOAL_TYPES: dict[str, type[msgspec.Struct]] = {  # goal/<id>/<what>
-    "request": GraspGoal,
-    "feedback": GoalFeedback,
-    "result": GoalResult,
-}
 
 
-def message_type(key: str, space: bus.KeySpace | None = None) -> type[msgspec.Struct] | None:
-    """The message type carried by ``key`` (DESIGN §7), or None for a key without one."""
-    parts = (space or bus.KeySpace()).split(key)
-    if parts is None:
-        return None
-    rest = parts[1]
-    known = _SUFFIX_TYPES.get(rest)
-    if known is not None:
-        return known
-    chunks = rest.split("/")
-    if len(chunks) == 3 and chunks[0] == "goal":
-        return _GOAL_TYPES.get(chunks[2])
-    return None
-
-
-def recorder_key(space: bus.KeySpace, what: str) -> str:
-    """``zee/@recorder/<what>`` under ``space``."""
-    return f"{space.base}/{RECORDER_CHUNK}/{what}"
+def recorder_key(space: KeySpace, what: str) -> str:
+    """``zee/@recorder/<what>`` under ``space`` (:meth:`zee.keys.KeySpace.recorder`)."""
+    return space.recorder(what)
 
 
 def inline_refs(schema: Mapping[str, Any]) -> dict[str, Any]:
@@ -749,7 +670,7 @@ class LogWriter:
         self.space = space or bus.KeySpace()
         self.options = options or WriterOptions()
         self.clock = clock
-        self.liveliness_topic = f"{self.space.base}/{LIVELINESS_CHUNK}"
+        self.liveliness_topic = self.space.liveliness_topic
         encoder = msgspec.json.Encoder() if self.options.store == "json" else msgspec.msgpack.Encoder()
         self._encode = encoder.encode
         self._routes: dict[str, _Route] = {}
@@ -975,12 +896,7 @@ class LogWriter:
         """Record that the liveliness token ``key`` appeared (``alive``) or vanished."""
         if self._mcap is None:
             raise RuntimeError("the log is closed")
-        parts = self.space.split(key)
-        hand, service = None, None
-        if parts is not None:
-            hand = parts[0]
-            rest = parts[1].split("/")
-            service = rest[1] if len(rest) == 2 and rest[0] == "alive" else None
+        hand, service = self.space.alive_service(key)
         change = LivelinessChange(key=key, alive=alive, hand=hand, service=service)
         self.messages += 1
         self._mcap.add_message(self._channel(self._liveliness), self.messages & 0xFFFFFFFF, recv_ns, recv_ns,
@@ -1090,7 +1006,7 @@ class Recorder:
         self.options = options or WriterOptions()
         self.queue_size = queue_size
         self.queue_bytes = queue_bytes
-        self.keys = list(keys) if keys else [f"{self.space.base}/**"]
+        self.keys = list(keys) if keys else [self.space.all]
         output = Path(output)
         if output.suffix == ".mcap":
             self.directory, self._first_name = output.parent, output.name
@@ -1211,15 +1127,15 @@ class Recorder:
             return self.status()
 
     def _subscribe(self) -> None:
-        session, base = self.session, self.space.base
+        session = self.session
         declared = [session.declare_subscriber(k, self._enqueue(_SAMPLE)) for k in self.keys]
         # Cached (latched) publishers: their history reaches a recorder that starts late.
-        for suffix in ("model", "catalog"):
+        for suffix in (MODEL, CATALOG):
             key = self.space.all_hands(suffix)
             if any(zenoh.KeyExpr(k).intersects(key) for k in self.keys):
                 declared.append(bus.declare_latched_subscriber(session, key, self._enqueue(_LATCHED)))
         declared.append(
-            session.liveliness().declare_subscriber(f"{base}/**/alive/**", self._enqueue(_LIVELINESS), history=True)
+            session.liveliness().declare_subscriber(self.space.any_alive, self._enqueue(_LIVELINESS), history=True)
         )
         with self._subs_lock:
             self._declared = declared

@@ -156,7 +156,7 @@ class Stack:
         service = self.add(name, "zee.recorder", ["record", "-o", str(output)])
         assert self.session is not None
         deadline = time.monotonic() + timeout
-        while not list(self.session.get(f"{bus.DEFAULT_ROOT}/@recorder/status", timeout=0.5)):
+        while not list(self.session.get(bus.KeySpace().recorder("status"), timeout=0.5)):
             self._check_alive()
             self._check_stop()
             if time.monotonic() > deadline:
@@ -214,7 +214,7 @@ class Stack:
             (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(str(sample.key_expr))
             changed.set()
 
-        subscriber = self.session.liveliness().declare_subscriber(f"{keys.base}/alive/*", on_token, history=True)
+        subscriber = self.session.liveliness().declare_subscriber(keys.alive_any, on_token, history=True)
         try:
             deadline = time.monotonic() + timeout
             while (missing := [s for s in services if keys.alive(s) not in alive]):

@@ -34,6 +34,7 @@ from schemas.messages import GoalFeedback, GoalStatus, GraspGoal, HandState
 from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
+from zee.keys import CATALOG, MODEL, STATE
 from zee.render import HandPoser, choose_view, kind_of
 
 # viser, pinocchio, the hand model and the client are imported where they are used, so that listing `view`
@@ -207,9 +208,9 @@ class Viewer:
         self._build_scenes(sources)
         self.intro = self.server.gui.add_markdown(self._intro_text(), order=0)
         self._declared: list[Any] = [
-            bus.declare_latched_messages(session, self.space, "model", HandInfo, self._on_description),
-            bus.declare_latched_messages(session, self.space, "catalog", ActionCatalog, self._on_description),
-            bus.TypedSubscriber(session, self.space.all_hands("state"), HandState, self._on_state),
+            bus.declare_latched_messages(session, self.space, MODEL, HandInfo, self._on_description),
+            bus.declare_latched_messages(session, self.space, CATALOG, ActionCatalog, self._on_description),
+            bus.TypedSubscriber(session, self.space.all_hands(STATE), HandState, self._on_state),
         ]
         self.presence = bus.PresenceWatcher(session, self.space, "hal", self._on_presence)
         self._stop = threading.Event()

@@ -43,6 +43,7 @@ from services.commander.journal import Journal, default_path
 from zee import bus
 from zee.cliargs import add_service_arguments, endpoint_text, open_session_from_args, positive
 from zee.hal import DEFAULT_RATE_HZ, hal_info_key, query_hal_infos
+from zee.keys import CATALOG, MODEL, STATE
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import Intruders, source_of
 from zee.realtime import make_realtime, rt_priority
@@ -131,10 +132,10 @@ class CommanderService:
         # Before anything that may call back into the service (a grasp reads presence at once).
         self.presence = bus.PresenceWatcher(session, self.space, "hal", self._on_presence)
         # drained by the control loop
-        self.states = bus.TypedSubscriber(session, any_hand("state"), HandState, on_garbage=self._on_bad_state)
+        self.states = bus.TypedSubscriber(session, any_hand(STATE), HandState, on_garbage=self._on_bad_state)
         self._declared += [
-            bus.declare_latched_messages(session, self.space, "model", HandInfo, self._on_description),
-            bus.declare_latched_messages(session, self.space, "catalog", ActionCatalog, self._on_description),
+            bus.declare_latched_messages(session, self.space, MODEL, HandInfo, self._on_description),
+            bus.declare_latched_messages(session, self.space, CATALOG, ActionCatalog, self._on_description),
             self.states,
             session.declare_queryable(any_hand("rpc/grasp"), bus.rpc_handler(GraspGoal)(self._grasp)),
             session.declare_queryable(any_hand("rpc/cancel"), bus.rpc_handler(CancelRequest)(self._cancel)),

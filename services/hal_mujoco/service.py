@@ -41,7 +41,7 @@ RTF_WINDOW = 500  # HAL cycles over which the real-time factor is measured (1 s 
 
 
 def sim_key(keys: bus.HandKeys, name: str) -> str:
-    return f"{keys.base}/sim/{name}"
+    return keys.sim(name)
 
 
 class MujocoHal(Hal):
