@@ -50,8 +50,8 @@ import zenoh  # noqa: E402
 
 from bench._load import MachineLoad  # noqa: E402
 from schemas.messages import MSGPACK_ENCODER, HandState, msgpack_decoder  # noqa: E402
+from schemas.recorder import Empty, RecorderStatus  # noqa: E402
 from zee import bus  # noqa: E402
-from zee.recorder import Empty, RecorderStatus  # noqa: E402
 
 PY = sys.executable
 JOINTS = [f"j{i}" for i in range(16)]
@@ -184,7 +184,7 @@ def raw_writer_rate(tmp: Path, messages: int = 300_000) -> float:
     to a file, in this process: what the file format allows on this machine, the recorder's yardstick."""
     from mcap.writer import CompressionType, Writer
 
-    from zee.recorder import json_schema
+    from zee.log.schema import json_schema
 
     payloads = sensor_payloads()
     path = tmp / "raw-writer.mcap"

@@ -101,7 +101,7 @@ _KEY_CHUNK = re.compile(r"(^|/)(alive|rpc|goal|sim|model|catalog|state|setpoint|
 # Places that spell such text and are not keys, with the reason.
 _NOT_KEYS = {
     ("services/commander/service.py", "f'{slot.hand}/state'"),  # a log message naming what came from an intruder
-    ("zee/logtools.py", "f\"{match['base']}/goal/*\""),  # the row label of `zee log info` (goals of one hand)
+    ("zee/log/info.py", "f\"{match['base']}/goal/*\""),  # the row label of `zee log info` (goals of one hand)
     ("bench/fleet.py", "f'{space.base}/{group_of(hands[0])}-$*/setpoint'"),  # one group of hands: a `$*` chunk
 }
 

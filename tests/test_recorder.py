@@ -1,7 +1,7 @@
 """The recorder and the log tools on real Zenoh sessions (loopback, explicit ports, no multicast) and real MCAP files.
 
 Tests about processes run the recorder as its own OS process (``python -m zee.recorder record``); the others drive
-:class:`zee.recorder.Recorder` or :class:`zee.recorder.LogWriter` in-process.
+:class:`zee.log.recorder.Recorder` or :class:`zee.log.writer.LogWriter` in-process.
 """
 
 from __future__ import annotations
@@ -31,20 +31,24 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from schemas.hand import FingerInfo, HandInfo, JointInfo
 from schemas.messages import GoalFeedback, GoalResult, GoalStatus, GraspGoal, HandState, JointSetpoint, encode
-from zee import bus, logtools
+from schemas.recorder import Empty, RecorderStatus
+from zee import bus
 from zee.hal import Hal, HalRunner, JointLimit, Reference, Sensed
-from zee.recorder import (
-    LIVELINESS_TOPIC,
-    MESSAGE_TYPES_BY_NAME,
-    Empty,
-    LogWriter,
-    McapWriter,
-    Recorder,
-    RecorderStatus,
-    WriterOptions,
-    message_type,
-    recorder_key,
-)
+from zee.keys import message_type
+from zee.log.cli import add_commands
+from zee.log.dummy import GoalReplay, replay_against_dummy
+from zee.log.export import export_json
+from zee.log.files import LogError, log_files
+from zee.log.goals import DEFAULT_TOLERANCE, compare_goals, recorded_goals, recorded_setpoints
+from zee.log.info import format_info, log_info
+from zee.log.layout import LIVELINESS_TOPIC
+from zee.log.mcap import McapWriter
+from zee.log.plot import plot_hand
+from zee.log.reader import LogMessage, decode, iter_log
+from zee.log.recorder import Recorder
+from zee.log.replay import replay
+from zee.log.schema import MESSAGE_TYPES_BY_NAME
+from zee.log.writer import LogWriter, WriterOptions
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -57,7 +61,7 @@ SPACE = bus.KeySpace()
 def cli(argv: Sequence[str]) -> int:
     """Run our subcommands the way the zee CLI will (``add_commands`` on a fresh parser)."""
     parser = argparse.ArgumentParser(prog="zee")
-    logtools.add_commands(parser.add_subparsers(dest="command", required=True))
+    add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(list(argv))
     code: int = args.run(args)
     return code
@@ -87,7 +91,7 @@ class RecorderProcess:
             return False
 
     def status(self) -> RecorderStatus:
-        return bus.call(self.session, recorder_key(SPACE, "status"), Empty(), RecorderStatus, timeout=2.0)
+        return bus.call(self.session, SPACE.recorder("status"), Empty(), RecorderStatus, timeout=2.0)
 
     def interrupt(self) -> RecorderStatus:
         """SIGINT (a normal stop); returns the final status it prints."""
@@ -118,8 +122,8 @@ class EchoHal(Hal):
 
 def seqs_by_topic(paths: Sequence[Path], topics: set[str]) -> dict[str, list[int]]:
     out: dict[str, list[int]] = {t: [] for t in topics}
-    for m in logtools.iter_log(paths, topics=topics):
-        out[m.topic].append(logtools.decode(m).seq)
+    for m in iter_log(paths, topics=topics):
+        out[m.topic].append(decode(m).seq)
     return out
 
 
@@ -188,10 +192,10 @@ def test_rotation_by_size_keeps_every_part_self_contained(tmp_path: Path) -> Non
         files = w.files
     assert len(files) >= 3 and files[1].name == "r_001.mcap" and files[2].name == "r_002.mcap"
     for f in files:  # each part alone: finished, with the hand's model repeated
-        info = logtools.log_info([f])
+        info = log_info([f])
         assert not info.truncated
         assert info.channels["zee/h1/model"].count == 1
-    info = logtools.log_info([tmp_path])  # the directory: parts in order
+    info = log_info([tmp_path])  # the directory: parts in order
     assert info.channels["zee/h1/state"].count == 6000
     assert info.channels["zee/h1/state"].gaps == 0 and info.channels["zee/h1/state"].restarts == 0
 
@@ -321,9 +325,9 @@ def test_zero_loss_under_a_normal_stop(tmp_path: Path, port: int) -> None:
     recorded = seqs_by_topic([tmp_path / "run.mcap"], set(published))
     for topic, n in published.items():
         assert recorded[topic] == list(range(n)), f"{topic}: {len(recorded[topic])} of {n}"
-    info = logtools.log_info([tmp_path / "run.mcap"])
+    info = log_info([tmp_path / "run.mcap"])
     assert not info.truncated
-    alive = [logtools.decode(m) for m in logtools.iter_log([tmp_path / "run.mcap"], topics={LIVELINESS_TOPIC})]
+    alive = [decode(m) for m in iter_log([tmp_path / "run.mcap"], topics={LIVELINESS_TOPIC})]
     assert {(c.hand, c.service, c.alive) for c in alive} == {(h, "hal", a) for h in hands for a in (True, False)}
     for h in hands:
         c = info.channels[SPACE.hand(h).state]
@@ -374,7 +378,7 @@ def test_kill_9_leaves_a_readable_log_truncated_at_the_last_flush(tmp_path: Path
         rec.proc.send_signal(signal.SIGKILL)
         rec.proc.wait(10)
         stop.set()
-    info = logtools.log_info([log])
+    info = log_info([log])
     assert info.truncated and info.files[0].error  # reported, not raised
     seqs = seqs_by_topic([log], {"zee/crash/state"})["zee/crash/state"]
     assert seqs == list(range(len(seqs))), "the readable part has no holes"
@@ -424,16 +428,16 @@ def test_garbage_is_kept_raw_on_a_marked_channel_and_recording_goes_on(
         final = rec.stop()
     assert final.garbage == expected - 3 and final.errors == 0
     path = Path(final.path or "")
-    by_topic: dict[str, list[logtools.LogMessage]] = {}
-    for m in logtools.iter_log([path]):
+    by_topic: dict[str, list[LogMessage]] = {}
+    for m in iter_log([path]):
         by_topic.setdefault(m.topic, []).append(m)
     for key, payloads in garbage.items():
         msgs = by_topic[key + "/@garbage"]
         assert [m.data for m in msgs] == payloads
         assert all(m.garbage and m.channel.metadata["zee.key"] == key for m in msgs)
         assert msgs[0].channel.metadata["zee.expected"] == message_type(key).__name__  # type: ignore[union-attr]
-    assert [logtools.decode(m).seq for m in by_topic["zee/g1/state"]] == [0, 1, 2]
-    assert logtools.log_info([path]).garbage == expected - 3
+    assert [decode(m).seq for m in by_topic["zee/g1/state"]] == [0, 1, 2]
+    assert log_info([path]).garbage == expected - 3
 
 
 def test_control_queryables_and_latched_history(tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]) -> None:
@@ -443,32 +447,32 @@ def test_control_queryables_and_latched_history(tmp_path: Path, pair: tuple[zeno
     rec = Recorder(a, tmp_path / "first.mcap", space=SPACE)
     def answers() -> bool:  # the queryables are declared on `a`; `b` learns of them asynchronously
         try:
-            return not bus.call(b, recorder_key(SPACE, "status"), None, RecorderStatus).recording
+            return not bus.call(b, SPACE.recorder("status"), None, RecorderStatus).recording
         except bus.RpcError:
             return False
 
     try:
         assert eventually(answers, timeout=5)
-        started = bus.call(b, recorder_key(SPACE, "start"), None, RecorderStatus)
+        started = bus.call(b, SPACE.recorder("start"), None, RecorderStatus)
         assert started.recording and started.path == str(tmp_path / "first.mcap")
         with pytest.raises(bus.RpcError) as e:
-            bus.call(b, recorder_key(SPACE, "start"), {"name": "other"}, RecorderStatus)
+            bus.call(b, SPACE.recorder("start"), {"name": "other"}, RecorderStatus)
         assert e.value.code.value == "exists"
         assert eventually(lambda: rec.status().messages >= 1, timeout=5)  # the model, from the publisher's cache
         model_pub.put(encode(hand_info("l1")))  # a new publication: recorded once, not twice
         time.sleep(0.5)
-        stopped = bus.call(b, recorder_key(SPACE, "stop"), None, RecorderStatus)
+        stopped = bus.call(b, SPACE.recorder("stop"), None, RecorderStatus)
         assert not stopped.recording
-        assert not bus.call(b, recorder_key(SPACE, "stop"), None, RecorderStatus).recording  # idempotent
-        again = bus.call(b, recorder_key(SPACE, "start"), {"name": "second"}, RecorderStatus)
+        assert not bus.call(b, SPACE.recorder("stop"), None, RecorderStatus).recording  # idempotent
+        again = bus.call(b, SPACE.recorder("start"), {"name": "second"}, RecorderStatus)
         assert again.path == str(tmp_path / "second.mcap")
         rec.stop()
     finally:
         rec.close()
         model_pub.undeclare()
-    info = logtools.log_info([tmp_path / "first.mcap"])
+    info = log_info([tmp_path / "first.mcap"])
     assert info.channels["zee/l1/model"].count == 2
-    assert not info.truncated and logtools.log_info([tmp_path / "second.mcap"]).files[0].complete
+    assert not info.truncated and log_info([tmp_path / "second.mcap"]).files[0].complete
 
 
 # =========================================================================== replay
@@ -518,7 +522,7 @@ def test_replay_keeps_the_original_pacing(tmp_path: Path, pair: tuple[zenoh.Sess
     got, close = arrivals(b, "zee/p1/state")
     others, close2 = arrivals(b, "zee/p2/state")
     time.sleep(0.3)
-    stats = logtools.replay(a, [tmp_path / "paced.mcap"], keys=["zee/p1/**"])
+    stats = replay(a, [tmp_path / "paced.mcap"], keys=["zee/p1/**"])
     time.sleep(0.2)
     close()
     close2()
@@ -603,22 +607,22 @@ def test_plot_writes_a_png_of_the_asked_size_that_is_not_blank(tmp_path: Path) -
     blue = ((rgb[:, :, 2] > 0.6) & (rgb[:, :, 0] < 0.3)).sum()
     red = ((rgb[:, :, 0] > 0.7) & (rgb[:, :, 1] < 0.3) & (rgb[:, :, 2] < 0.3)).sum()
     assert blue > 200 and red > 200, (blue, red)
-    with pytest.raises(logtools.LogError):
-        logtools.plot_hand([tmp_path / "grasp.mcap"], "nobody", tmp_path / "x.png")
+    with pytest.raises(LogError):
+        plot_hand([tmp_path / "grasp.mcap"], "nobody", tmp_path / "x.png")
 
 
 def test_recorded_goals_and_export_to_json(tmp_path: Path) -> None:
     grasp_log(tmp_path / "grasp.mcap")
-    goals = logtools.recorded_goals([tmp_path / "grasp.mcap"], "h1")
+    goals = recorded_goals([tmp_path / "grasp.mcap"], "h1")
     assert [(g.goal_id, g.status) for g in goals] == [("g1", "succeeded"), ("g2", "cancelled")]
     assert goals[0].setpoints == 200 and goals[0].targets["j0"] == pytest.approx(1.2, abs=0.01)
     assert [p for _, p in goals[0].phases] == ["close", "hold"]
-    assert len(logtools.recorded_setpoints([tmp_path / "grasp.mcap"], "h1")) == 320
-    same = logtools.compare_goals(goals, goals)
+    assert len(recorded_setpoints([tmp_path / "grasp.mcap"], "h1")) == 320
+    same = compare_goals(goals, goals)
     assert all(c.same and c.max_position_error == 0 for c in same)
 
     out = tmp_path / "grasp.json.mcap"
-    stats = logtools.export_json([tmp_path / "grasp.mcap"], out)
+    stats = export_json([tmp_path / "grasp.mcap"], out)
     assert stats.converted == stats.messages > 0
     with open(out, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
@@ -629,7 +633,7 @@ def test_recorded_goals_and_export_to_json(tmp_path: Path) -> None:
             decoded = msgspec.json.decode(message.data, type=HandState)
             assert decoded.hand == "h1" and channel.metadata["zee.type"] == "HandState"
             break
-    before, after = logtools.log_info([tmp_path / "grasp.mcap"]), logtools.log_info([out])
+    before, after = log_info([tmp_path / "grasp.mcap"]), log_info([out])
     assert {t: c.count for t, c in before.channels.items()} == {t: c.count for t, c in after.channels.items()}
 
 
@@ -676,11 +680,11 @@ def test_export_of_a_rotated_recording_writes_each_latched_message_once_in_time_
     catalog once, messages and chunks in log-time order (the mcap package's reader), the ``zee`` metadata kept, and
     every JSON message valid for its schema: the non-finite ones (which JSON cannot hold) stay raw on @garbage."""
     counts = rotated_recording(tmp_path / "rec")
-    parts = logtools.log_files([tmp_path / "rec"])
+    parts = log_files([tmp_path / "rec"])
     assert len(parts) == 6
-    assert all(logtools.log_info([p]).channels["zee/h1/model"].count == 1 for p in parts)  # each part readable alone
+    assert all(log_info([p]).channels["zee/h1/model"].count == 1 for p in parts)  # each part readable alone
     out = tmp_path / "export.mcap"
-    stats = logtools.export_json([tmp_path / "rec"], out, chunk_size=8192)
+    stats = export_json([tmp_path / "rec"], out, chunk_size=8192)
     with open(out, "rb") as f:
         reader = make_reader(f, validate_crcs=True)
         summary = reader.get_summary()
@@ -708,10 +712,10 @@ def test_export_of_a_rotated_recording_writes_each_latched_message_once_in_time_
     assert meta.metadata["store"] == "json" and meta.metadata["format_version"] == "1"
     assert meta.metadata["exported_from"] == ",".join(p.name for p in parts) and meta.metadata["key_base"] == "zee"
     # log info over the parts counts each publication once, and the goals in one row
-    info = logtools.log_info([tmp_path / "rec"])
+    info = log_info([tmp_path / "rec"])
     assert info.channels["zee/h1/model"].count == 1 and info.goals["zee/h1/goal/*"].goals == counts["goal"]
     assert info.goals["zee/h1/goal/*"].statuses == {"succeeded": counts["goal"]}
-    rows = [line for line in logtools.format_info(info).splitlines() if line.startswith("zee/h1/goal")]
+    rows = [line for line in format_info(info).splitlines() if line.startswith("zee/h1/goal")]
     assert len(rows) == 1 and rows[0].split()[:3] == ["zee/h1/goal/*", str(counts["goal"]), "goals"], rows
 
 
@@ -724,7 +728,7 @@ def test_export_puts_slightly_out_of_order_messages_back_in_order(tmp_path: Path
         for i, ts in enumerate(times):
             w.write_sample("zee/h1/state", encode(state("h1", i)), "msgpack", ts)
     out = tmp_path / "sorted.mcap"
-    stats = logtools.export_json([src], out)
+    stats = export_json([src], out)
     with open(out, "rb") as f:
         got = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)]
     assert got == sorted(times) and stats.late == 0
@@ -746,7 +750,7 @@ def test_log_info_says_exactly_where_an_unfinished_file_ends(tmp_path: Path) -> 
     (tmp_path / "boundary.mcap").write_bytes(data[:boundary])
     (tmp_path / "inside.mcap").write_bytes(data[:last.chunk_start_offset + 50])  # inside the last chunk
     (tmp_path / "magic.mcap").write_bytes(data[:8])
-    errors = {name: logtools.log_info([tmp_path / f"{name}.mcap"]).files[0] for name in ("boundary", "inside", "magic")}
+    errors = {name: log_info([tmp_path / f"{name}.mcap"]).files[0] for name in ("boundary", "inside", "magic")}
     assert all(r.truncated for r in errors.values())
     assert "ends after a complete record" in (errors["boundary"].error or ""), errors["boundary"]
     assert "ends inside a record" in (errors["inside"].error or ""), errors["inside"]
@@ -761,13 +765,13 @@ def test_cli_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[st
             cli(argv)
         assert e.value.code == 0
         assert "usage: zee" in capsys.readouterr().out
-    with pytest.raises(logtools.LogError):
+    with pytest.raises(LogError):
         cli(["log", "info", str(tmp_path / "missing.mcap")])
     (tmp_path / "not.mcap").write_bytes(b"hello, not an mcap file")
-    with pytest.raises(logtools.LogError):
-        logtools.log_info([tmp_path / "not.mcap"])
+    with pytest.raises(LogError):
+        log_info([tmp_path / "not.mcap"])
     (tmp_path / "empty.mcap").write_bytes(b"")  # killed before the first flush: truncated, not an error
-    info = logtools.log_info([tmp_path / "empty.mcap"])
+    info = log_info([tmp_path / "empty.mcap"])
     assert info.truncated and info.messages == 0
 
 
@@ -808,7 +812,7 @@ def test_replay_against_the_dummy_hal_reproduces_a_dummy_run(tmp_path: Path,
             time.sleep(0.2)
             pub.close()
             rec.stop()
-    assert not any(g.request for g in logtools.recorded_goals([log], hand))  # a log without goal requests
+    assert not any(g.request for g in recorded_goals([log], hand))  # a log without goal requests
     capsys.readouterr()
     code = cli(["replay", str(log), "--against-dummy", "--hand", hand, "--json"])
     out, err = capsys.readouterr()
@@ -830,13 +834,13 @@ def rewrite_log(src: Path, dst: Path, edit: Callable[[str, object], object | Non
     with open(dst, "xb") as f:
         writer = McapWriter(f)
         channels: dict[int, int] = {}
-        for m in logtools.iter_log([src]):
+        for m in iter_log([src]):
             cid = channels.get(m.channel.id)
             if cid is None:
                 cid = channels[m.channel.id] = writer.add_channel(m.topic, m.encoding, 0, m.channel.metadata)
             data = m.data
             if m.type_name and not m.garbage and m.encoding == "msgpack":
-                new = edit(m.key, logtools.decode(m))
+                new = edit(m.key, decode(m))
                 data = data if new is None else encode(new)
             writer.add_message(cid, m.sequence, m.log_time, m.publish_time, data)
         writer.finish()
@@ -899,7 +903,7 @@ def test_against_dummy_resends_the_recorded_goals_and_compares_their_results(
     urdf, srdf = bundled()["five_finger"]
     source = f"{GOAL_HAND}={urdf},{srdf}"
     log, statuses = goals_log, GOAL_STATUSES
-    goals = logtools.recorded_goals([log], GOAL_HAND)
+    goals = recorded_goals([log], GOAL_HAND)
     assert [g.status for g in goals] == statuses
     assert [g.request for g in goals] == GOAL_REQUESTS
     assert all(g.request_ns and g.result_ns and g.request_ns <= g.result_ns for g in goals)
@@ -924,7 +928,7 @@ def test_against_dummy_resends_the_recorded_goals_and_compares_their_results(
         return None
 
     rewrite_log(log, tampered, edit)
-    assert [g.status for g in logtools.recorded_goals([tampered], GOAL_HAND)][:2] == ["aborted", "preempted"]
+    assert [g.status for g in recorded_goals([tampered], GOAL_HAND)][:2] == ["aborted", "preempted"]
     code = cli(["replay", str(tampered), "--against-dummy", "--hand", GOAL_HAND, "--description", source,
                 "--json"])
     report = json.loads(capsys.readouterr().out.splitlines()[-1])
@@ -946,11 +950,11 @@ def test_against_dummy_gives_the_same_verdict_run_after_run(goals_log: Path) -> 
     runs, no_stack = [], []
     for _ in range(10):
         try:
-            r = logtools.replay_against_dummy([goals_log], GOAL_HAND, "five_finger")
-        except logtools.LogError as e:  # the private stack did not come up (its commander, not the replay)
+            r = replay_against_dummy([goals_log], GOAL_HAND, "five_finger")
+        except LogError as e:  # the private stack did not come up (its commander, not the replay)
             no_stack.append(str(e))
             continue
-        assert isinstance(r, logtools.GoalReplay)
+        assert isinstance(r, GoalReplay)
         if all(c.replayed_status is None for c in r.goals):  # not one goal accepted: the stack was not ready
             no_stack.append("; ".join(c.note for c in r.goals))
             continue
@@ -961,4 +965,4 @@ def test_against_dummy_gives_the_same_verdict_run_after_run(goals_log: Path) -> 
         assert [replayed for _, replayed, _ in goals] == GOAL_STATUSES, goals
         for recorded, _, err in goals:
             if recorded != "deadline_exceeded":
-                assert err is not None and err <= logtools.DEFAULT_TOLERANCE, goals
+                assert err is not None and err <= DEFAULT_TOLERANCE, goals

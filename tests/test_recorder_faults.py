@@ -22,8 +22,10 @@ import pytest
 from conftest import eventually
 from test_recorder import ROOT, RecorderProcess
 
-from zee import bus, logtools
-from zee.recorder import DEFAULT_QUEUE_BYTES, Empty, RecorderStatus, recorder_key
+from schemas.recorder import Empty, RecorderStatus
+from zee import bus
+from zee.log.info import log_info
+from zee.log.recorder import DEFAULT_QUEUE_BYTES
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -153,7 +155,7 @@ def test_a_full_disk_stops_recording_cleanly_with_bounded_memory(tiny_disk: Path
     # single scheduling stall of 100 ms moves it, recorder or not.
     assert with_recorder["p50_us"] <= 2 * without_recorder["p50_us"] + 300, (with_recorder, without_recorder)
     # The file on the full disk is readable up to its last complete chunk, reported as truncated.
-    info = logtools.log_info([tiny_disk])
+    info = log_info([tiny_disk])
     assert info.truncated and 0 < info.messages <= st.messages
 
 
@@ -166,7 +168,7 @@ def spawn_recorder(output: Path, port: int, *extra: str) -> subprocess.Popen[byt
 
 def status_of(session: object, timeout: float = 1.0) -> RecorderStatus | None:
     try:
-        return bus.call(session, recorder_key(bus.KeySpace(), "status"), Empty(), RecorderStatus,  # type: ignore[arg-type]
+        return bus.call(session, bus.KeySpace().recorder("status"), Empty(), RecorderStatus,  # type: ignore[arg-type]
                         timeout=timeout)
     except bus.RpcError:
         return None
@@ -198,7 +200,7 @@ def test_sigterm_ends_the_recorder_within_2_s_in_every_state(state: str, tmp_pat
     # Killed by the default action only if the signal came before the handler was installed (still importing).
     assert proc.returncode in (0, -signal.SIGTERM), err.decode()[-2000:]
     if state in ("recording", "flooded"):
-        info = logtools.log_info([tmp_path / "logs"])
+        info = log_info([tmp_path / "logs"])
         final = msgspec.json.decode(out.splitlines()[-1], type=RecorderStatus)
         assert info.messages > (1000 if state == "recording" else 0) and (state == "recording" or final.dropped > 0)
         # Finished; or, on a host so busy that finishing did not fit in the time left, left readable up to its last

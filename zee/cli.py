@@ -381,7 +381,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except bus.PortInUse as exc:
         raise _busy(args, exc) from None
     if args.record:
-        from zee.logtools import log_info
+        from zee.log.info import log_info
 
         info = log_info([args.record])
         missing = sum(c.missing for c in info.channels.values())
@@ -471,7 +471,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own subcommands (each has `add_commands(subparsers)`).
-PLUGGED_COMMANDS = ("zee.logtools", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
+PLUGGED_COMMANDS = ("zee.log.cli", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
 
 SERVICES = {
     "extractor": ("services.extractor.service", "serve hand models and catalogs on Zenoh"),
