@@ -317,7 +317,7 @@ def throughput(stack: contextlib.ExitStack, variant: str, rates: Sequence[int], 
     counts = channel_counts(out)
     best = 0
     for n, step in enumerate(steps):
-        keys = [k for k in published if k.startswith(f"zee/{tag}{n}h")]
+        keys = [k for k in published if k.startswith(f"{SPACE.base}/{tag}{n}h")]
         got = sum(counts.get(k, 0) for k in keys)
         step["recorded"] = got
         step["lost"] = step["published"] - got

@@ -35,6 +35,7 @@ def test_the_recorder_and_hal_keys_sit_beside_the_hands() -> None:
     assert h.goal_request("g") == "site/zee/h1/goal/g/request"
     assert h.goal_requests == "site/zee/h1/goal/*/request"
     assert h.sim("snapshot") == "site/zee/h1/sim/snapshot"
+    assert space.all_rpc("grasp") == "site/zee/*/rpc/grasp" and space.all_goal_results == "site/zee/*/goal/*/result"
 
 
 def test_a_space_is_found_again_from_its_base() -> None:
@@ -57,9 +58,11 @@ def test_bad_names_raise_a_typed_error(bad: str) -> None:
         KeySpace().hand("h").alive(bad)
 
 
-def test_unknown_recorder_queries_are_refused() -> None:
+def test_unknown_queries_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown recorder query"):
         KeySpace().recorder("reboot")
+    with pytest.raises(ValueError, match="unknown rpc"):
+        KeySpace().all_rpc("reboot")
 
 
 def test_every_published_key_names_its_message_type() -> None:

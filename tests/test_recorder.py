@@ -39,7 +39,7 @@ from zee.log.cli import add_commands
 from zee.log.dummy import GoalReplay, replay_against_dummy
 from zee.log.export import export_json
 from zee.log.files import LogError, log_files
-from zee.log.goals import DEFAULT_TOLERANCE, compare_goals, recorded_goals, recorded_setpoints
+from zee.log.goals import DEFAULT_TOLERANCE, RecordedGoal, compare_goals, recorded_goals, recorded_setpoints
 from zee.log.info import format_info, log_info
 from zee.log.layout import LIVELINESS_TOPIC
 from zee.log.mcap import McapWriter
@@ -776,6 +776,25 @@ def test_cli_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 # =========================================================================== against the dummy HAL
+
+
+def test_the_goal_schedule_keeps_recorded_order_spacing_and_what_stopped_what() -> None:
+    """Pure: the events an against-dummy replay sends, from recorded goals (no stack)."""
+    from zee.log.dummy import CANCEL, SEND, _Schedule
+
+    def goal(n: int, request_ns: int, status: GoalStatus | None, result_ns: int | None) -> RecordedGoal:
+        result = None if status is None else GoalResult(goal_id=f"g{n}", stamp_ns=result_ns or 0, status=status)
+        return RecordedGoal("h", f"g{n}", request_ns, result=result, result_ns=result_ns,
+                            request=GraspGoal("trig", ["index"], closure=10.0), request_ns=request_ns)
+
+    requested = [goal(0, 1_000, GoalStatus.PREEMPTED, 3_000), goal(1, 3_000, GoalStatus.SUCCEEDED, 5_000),
+                 goal(2, 6_000, GoalStatus.CANCELLED, 8_000), goal(3, 9_000, None, None)]
+    s = _Schedule.of(requested)
+    assert s.t0 == 1_000
+    assert s.events == [(0, SEND, 0), (2_000, SEND, 1), (5_000, SEND, 2), (7_000, CANCEL, 2), (8_000, SEND, 3)]
+    assert s.ended_before == [(5_000, 1), (8_000, 2)]  # the preempted goal is ended by the next request itself
+    assert [s.stops(SEND, i) for i in range(4)] == [None, 0, None, None] and s.stops(CANCEL, 2) == 2
+    assert [s.end_offset(i) for i in range(4)] == [2_000, 4_000, 7_000, 8_000]  # no result: the last event
 
 
 def test_replay_against_the_dummy_hal_reproduces_a_dummy_run(tmp_path: Path,

@@ -107,6 +107,13 @@ def alive_suffix(service: str | None = None) -> str:
     return f"{ALIVE}/{'*' if service is None else validate_chunk(service, 'service name')}"
 
 
+def rpc_suffix(name: str) -> str:
+    """``rpc/<name>`` for one of :data:`RPC_NAMES`, the part of a queryable's key after the hand."""
+    if name not in RPC_NAMES:
+        raise ValueError(f"unknown rpc {name!r}; expected one of {', '.join(RPC_NAMES)}")
+    return f"{RPC}/{name}"
+
+
 def _goal(goal_id: str, what: str) -> str:
     return f"{GOAL}/{validate_chunk(goal_id, 'goal id')}/{what}"
 
@@ -155,9 +162,7 @@ class HandKeys:
         return f"{self.base}/{GOAL}/*/request"
 
     def rpc(self, name: str) -> str:
-        if name not in RPC_NAMES:
-            raise ValueError(f"unknown rpc {name!r}; expected one of {', '.join(RPC_NAMES)}")
-        return f"{self.base}/{RPC}/{name}"
+        return f"{self.base}/{rpc_suffix(name)}"
 
     def alive(self, service: str) -> str:
         return f"{self.base}/{alive_suffix(service)}"
@@ -220,6 +225,15 @@ class KeySpace:
     def all_hands(self, suffix: str = "**") -> str:
         """Pattern over every hand, e.g. ``all_hands("alive/hal")`` -> ``zee/*/alive/hal``."""
         return f"{self.base}/*/{suffix}"
+
+    def all_rpc(self, name: str) -> str:
+        """Pattern over the ``rpc/<name>`` queryable of every hand (what the commander serves)."""
+        return self.all_hands(rpc_suffix(name))
+
+    @property
+    def all_goal_results(self) -> str:
+        """Pattern over the result of every goal of every hand."""
+        return self.all_hands(f"{GOAL}/*/result")
 
     def all_alive(self, service: str | None = None) -> str:
         """Pattern over the ``service`` token of every hand (None: of every service)."""

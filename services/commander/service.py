@@ -137,10 +137,10 @@ class CommanderService:
             bus.declare_latched_messages(session, self.space, MODEL, HandInfo, self._on_description),
             bus.declare_latched_messages(session, self.space, CATALOG, ActionCatalog, self._on_description),
             self.states,
-            session.declare_queryable(any_hand("rpc/grasp"), bus.rpc_handler(GraspGoal)(self._grasp)),
-            session.declare_queryable(any_hand("rpc/cancel"), bus.rpc_handler(CancelRequest)(self._cancel)),
-            session.declare_queryable(any_hand("rpc/list"), bus.rpc_handler(ListRequest)(self._list)),
-            session.declare_queryable(any_hand("goal/*/result"), self._get_result),
+            session.declare_queryable(self.space.all_rpc("grasp"), bus.rpc_handler(GraspGoal)(self._grasp)),
+            session.declare_queryable(self.space.all_rpc("cancel"), bus.rpc_handler(CancelRequest)(self._cancel)),
+            session.declare_queryable(self.space.all_rpc("list"), bus.rpc_handler(ListRequest)(self._list)),
+            session.declare_queryable(self.space.all_goal_results, self._get_result),
             # The extractor's latched model publisher has a token naming its session: when it goes, so
             # does the binding of that hand's descriptions.
             session.liveliness().declare_subscriber(any_hand("model/@adv/pub/**"), self._on_publisher, history=True),
