@@ -62,6 +62,37 @@ def test_explain_lists_the_arm_as_outside_the_hand(capsys: pytest.CaptureFixture
     assert all(joint in out for joint in PANDA_ARM)
 
 
+ARM_GROUP = '<group name="panda_arm"><chain base_link="panda_link0" tip_link="panda_link8"/></group>'
+FINGER_GROUPS = ('<group name="left"><chain base_link="panda_hand" tip_link="panda_leftfinger"/></group>'
+                 '<group name="right"><chain base_link="panda_hand" tip_link="panda_rightfinger"/></group>')
+
+
+@pytest.mark.parametrize("groups", [ARM_GROUP, ARM_GROUP.replace(
+    '<chain base_link="panda_link0" tip_link="panda_link8"/>', "".join(f'<joint name="{j}"/>' for j in PANDA_ARM))])
+def test_an_srdf_with_only_the_arm_group_never_makes_the_arm_a_finger(groups: str, tmp_path: Path) -> None:
+    """A MoveIt SRDF written for arm planning (xArm7 + Ability hand in dex-urdf: one `xarm7` group of joints, no
+    end effector) names only the arm; the hand hanging below it is found by inference, the arm stays outside."""
+    urdf, _ = wild_files("panda")
+    srdf = tmp_path / "arm.srdf"
+    srdf.write_text(f'<?xml version="1.0"?><robot name="panda">{groups}</robot>')
+    hand = HandModel(urdf, srdf)
+    assert [f.name for f in hand.fingers] == ["panda_leftfinger", "panda_rightfinger"]
+    assert hand.palm == "panda_hand"
+    assert hand.outside == PANDA_ARM
+    assert "'panda_arm' carry the hand" in hand.choice.reason
+    assert not {j for a in extract(hand).catalog.actions for j in a.targets} & set(PANDA_ARM)
+
+
+def test_finger_groups_beside_an_arm_group_are_the_fingers(tmp_path: Path) -> None:
+    urdf, _ = wild_files("panda")
+    srdf = tmp_path / "arm_and_fingers.srdf"
+    srdf.write_text(f'<?xml version="1.0"?><robot name="panda">{ARM_GROUP}{FINGER_GROUPS}</robot>')
+    hand = HandModel(urdf, srdf)
+    assert [f.name for f in hand.fingers] == ["left", "right"]
+    assert hand.outside == PANDA_ARM
+    assert "not 'panda_arm'" in hand.choice.reason
+
+
 # ----------------------------------------------------------------------------------------------- shadow
 
 

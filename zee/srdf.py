@@ -12,8 +12,9 @@ End effector choice (every `<end_effector>` is considered):
   per-finger ones, then the one written first. `--end-effector NAME` picks one (naming a per-finger end
   effector picks them all). The chosen end effector's `parent_link` marks the hand's boundary.
 
-Without `<end_effector>`, every chain group without subgroups is a finger; without any, the fingers are inferred
-from the whole URDF.
+Without `<end_effector>`, every chain group without subgroups is a finger, unless a hand hangs below its tip (an
+arm's group in a MoveIt SRDF written for arm planning): then the fingers are inferred below the deepest such tip,
+which marks the hand's boundary. Without any chain group, the fingers are inferred from the whole URDF.
 """
 
 from __future__ import annotations
@@ -174,19 +175,35 @@ class Srdf:
 
     # ------------------------------------------------------------------------------------ end effectors
 
+    def _choose_without_end_effector(self, tree: KinTree) -> HandChoice:
+        """Chain groups without subgroups are the fingers, except those that carry a hand below their tip: a
+        MoveIt SRDF written for an arm (xArm7 + Ability hand) has only the arm's group, and an arm is no finger."""
+        chains = [self._chain_spec(n, tree) for n, g in self.groups.items()
+                  if g.find("group") is None and self._is_chain(g)]
+        carriers = [c for c in chains if _carries_a_hand(tree, c.tip)]
+        fingers = tuple(c for c in chains if c not in carriers)
+        if fingers:
+            why = f"no <end_effector>: the {len(fingers)} chain groups without subgroups are the fingers"
+            if carriers:
+                why += f" (not {', '.join(repr(c.name) for c in carriers)}: a hand hangs below its tip)"
+            return HandChoice(fingers, None, None, None, why)
+        if carriers:
+            start = max((c.tip for c in carriers), key=lambda link: len(tree.ancestors(link)))
+            inference = tree.infer(start)
+            names = ", ".join(repr(c.name) for c in carriers)
+            return HandChoice(inference.fingers, None, start, inference.palm,
+                              f"no <end_effector>; the chain groups {names} carry the hand (an arm or a wrist): "
+                              f"fingers inferred below '{start}'", inference.dropped)
+        inference = tree.infer()
+        return HandChoice(inference.fingers, None, None, inference.palm,
+                          "no <end_effector> and no chain group: fingers inferred from the URDF", inference.dropped)
+
     def choose(self, tree: KinTree, wanted: str | None = None) -> HandChoice:
         """The hand's fingers from this SRDF (see the module docstring)."""
         if not self.end_effectors:
             if wanted is not None:
                 raise UnknownEndEffector(f"--end-effector {wanted}: {self.doc.path} has no <end_effector>")
-            chains = [n for n, g in self.groups.items() if g.find("group") is None and self._is_chain(g)]
-            if chains:
-                fingers = tuple(self._chain_spec(n, tree) for n in chains)
-                why = f"no <end_effector>: the {len(chains)} chain groups without subgroups are the fingers"
-                return HandChoice(fingers, None, None, None, why)
-            inference = tree.infer()
-            return HandChoice(inference.fingers, None, None, inference.palm,
-                              "no <end_effector> and no chain group: fingers inferred from the URDF", inference.dropped)
+            return self._choose_without_end_effector(tree)
         whole: list[tuple[ET.Element, HandChoice]] = []
         single: list[tuple[ET.Element, ChainSpec]] = []
         examined: list[str] = []
@@ -233,6 +250,15 @@ class Srdf:
             raise NoFingers(f"no fingers: examined end effectors {'; '.join(examined)}", self.doc.path)
         others = len({id(c) for _, c in candidates}) - 1
         return _because(best, f"the most fingers of {others + 1} candidates" if others else "the only candidate")
+
+
+def _carries_a_hand(tree: KinTree, link: str) -> bool:
+    """Whether a hand (two or more moving chains towards geometry) hangs below `link`."""
+    try:
+        tree.infer(link)
+    except NotAHand:
+        return False
+    return True
 
 
 def _because(choice: HandChoice, why: str) -> HandChoice:
