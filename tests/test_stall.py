@@ -249,14 +249,14 @@ def test_a_failing_hand_is_isolated_and_its_goal_ends_with_the_reason(tmp_path: 
                     time.sleep(0.05)
                 controller = commander.slots["bad"].controller
                 assert controller is not None
-                healthy = controller.step
+                healthy = controller._begin_tick  # the first part of every tick, hand by hand
 
-                def broken(now: float, judge: bool = True) -> object:
+                def broken(now: float, judge: bool) -> object:
                     if controller.goal is not None:
                         raise ZeroDivisionError("injected")
                     return healthy(now, judge)
 
-                controller.step = broken  # type: ignore[method-assign]
+                controller._begin_tick = broken  # type: ignore[method-assign,assignment]
                 with caplog.at_level(logging.INFO, logger="zee.commander"):
                     doomed = bad.send(GraspGoal("fing_flex", ["b"], closure=50.0))
                     kept = good.grasp(GraspGoal("fing_flex", ["b"], closure=50.0), timeout=30)
@@ -266,7 +266,7 @@ def test_a_failing_hand_is_isolated_and_its_goal_ends_with_the_reason(tmp_path: 
                 assert result.reason == "internal error: ZeroDivisionError: injected"
                 tracebacks = [r for r in caplog.records if r.exc_info and "control step failed" in r.getMessage()]
                 assert len(tracebacks) == 1
-                controller.step = healthy  # type: ignore[method-assign]
+                controller._begin_tick = healthy  # type: ignore[method-assign]
                 again = bad.grasp(GraspGoal("fing_flex", ["b"], closure=0.0), timeout=30)
                 assert again is not None and again.status == GoalStatus.SUCCEEDED, again
         finally:

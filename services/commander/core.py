@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -51,8 +51,6 @@ PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance /
 DEADLINE_FACTOR = 2.0
 DEADLINE_SLACK_S = 5.0
 SUCCESS = (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
-NONE = np.zeros(0)  # the motion arrays of a goal that has not moved yet
-NONE.flags.writeable = False
 
 
 def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
@@ -60,9 +58,10 @@ def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarra
     return np.minimum(np.maximum(values, lower), upper)
 
 
-def minimum_jerk(tau: float) -> float:
-    tau = min(max(tau, 0.0), 1.0)
-    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+def minimum_jerk(tau: np.ndarray) -> np.ndarray:
+    """The minimum-jerk profile at ``tau`` (clipped to [0, 1]), one value per hand."""
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau * tau * tau * (10.0 + tau * (6.0 * tau - 15.0))
 
 
 def closure_for_aperture(action: PinchTight | PinchLoose, aperture: float) -> float:
@@ -112,6 +111,26 @@ class Phase:
         return PhaseResult(self.action, self.elements, self.closure, self.status, self.started_ns, self.finished_ns)
 
 
+@dataclass(frozen=True)
+class Motion:
+    """A phase's motion, over all the hand's actuated joints: one row of the arrays a tick steps hands with.
+
+    The joints the phase does not move have ``moving`` False, ``delta`` 0 and an infinite tolerance.
+    """
+
+    start: np.ndarray
+    delta: np.ndarray  # target - start
+    target: np.ndarray
+    tolerance: np.ndarray
+    moving: np.ndarray  # bool
+    since: float  # when it began (the caller's clock)
+    duration: float  # planned, s
+
+    @property
+    def span(self) -> float:
+        return float(np.abs(self.delta).sum())
+
+
 @dataclass
 class Goal:
     goal_id: str
@@ -121,11 +140,7 @@ class Goal:
     index: int = 0  # current phase
     stage: str = "before"  # before | moving | after
     stage_since: float = 0.0
-    # The motion of the current phase:
-    start: np.ndarray = field(default_factory=lambda: NONE)  # replaced, never written in place
-    delta: np.ndarray = field(default_factory=lambda: NONE)  # target - start
-    duration: float = 0.0
-    tolerance: np.ndarray = field(default_factory=lambda: NONE)
+    motion: Motion | None = None  # of the current phase, once it moves
     best_error: float = math.inf
     last_progress_at: float = 0.0
     samples_without_progress: int = 0
@@ -138,6 +153,11 @@ class Goal:
     @property
     def phase(self) -> Phase:
         return self.phases[self.index]
+
+    @property
+    def duration(self) -> float:
+        """The planned duration of the current motion, s (0 before it moves)."""
+        return self.motion.duration if self.motion is not None else 0.0
 
 
 @dataclass
@@ -337,37 +357,56 @@ class HandController:
         Motion is judged (progress, stall) only on a state measured since the previous tick, so a
         tick faster than the HAL, or a frozen stream, never counts as "no progress"; ``judge`` False
         holds every verdict for this tick (the caller knows its set-points may not be arriving).
+        (A `Stepper` steps many hands this way at once.)
         """
+        tick = Stepper().step([self], now, judge)[0]
+        if isinstance(tick, Exception):
+            raise tick
+        return tick
+
+    # -------------------------------------------------------------------------------------- inside
+
+    def _begin_tick(self, now: float, judge: bool) -> tuple[Tick | None, bool]:
+        """The part of a tick taken hand by hand, and whether a fresh state is to be judged. The tick is
+        None when the hand's goal is moving: its motion is then stepped with the other hands' (`Stepper`)."""
         if self.measured is None:
-            return Tick()
+            return Tick(), False
         fresh, self._fresh = self._fresh and judge, False
         if self.fatal is not None and self.goal is not None:
             # The hand is not under control: judging its motion would only invent a stall.
             self.reference = clamp(self.measured, self.lower, self.upper)
             fatal = self.fatal
             result = self._finish(GoalStatus.ABORTED, f"hal fault {fatal.code}: {fatal.message}".strip(), now)
-            return Tick(self._setpoint(now), None, [result])
+            return Tick(self._setpoint(now), None, [result]), fresh
         if self.reference is None:
             self.reference = clamp(self.measured, self.lower, self.upper)
-        tick = Tick(self._setpoint(now))
         goal = self.goal
-        if goal is None:
-            return tick
-        result = self._advance(goal, now, judge=fresh)
+        if goal is not None and goal.stage == "moving" and not self._past_deadline(goal, now):
+            return None, fresh
+        tick = Tick(self._setpoint(now))
+        if goal is not None:
+            self._end_tick(tick, goal, now, self._advance(goal, now, judge=fresh))
+        return tick, fresh
+
+    def _end_tick(self, tick: Tick, goal: Goal, now: float, result: GoalResult | None) -> None:
+        """The goal's result, or its feedback when one is due."""
         if result is not None:
             tick.results.append(result)
         elif now - goal.last_feedback_at >= FEEDBACK_PERIOD_S:
             goal.last_feedback_at = now
             tick.feedback = GoalFeedback(goal.goal_id, time.time_ns(), self._progress(goal), self._phase_name(goal),
                                          self._positions(goal))
-        return tick
 
-    # -------------------------------------------------------------------------------------- inside
+    @staticmethod
+    def _past_deadline(goal: Goal, now: float) -> bool:
+        # (A goal holding with on_stall=hold keeps holding until it is cancelled: the user's choice.)
+        return now - goal.accepted_at > goal.deadline and not (goal.holding and goal.default_deadline)
 
-    def _advance(self, goal: Goal, now: float, judge: bool = True) -> GoalResult | None:
-        """Move the goal through its stages; the result when it ends. ``judge``: a fresh measurement."""
-        if now - goal.accepted_at > goal.deadline and not (goal.holding and goal.default_deadline):
-            # (A goal holding with on_stall=hold keeps holding until it is cancelled: the user's choice.)
+    def _advance(self, goal: Goal, now: float, judge: bool = True,
+                 verdict: tuple[GoalStatus, str] | None = None) -> GoalResult | None:
+        """Move the goal through its stages; the result when it ends. ``judge``: a fresh measurement;
+        ``verdict``: the outcome of the current motion, judged already (by a `Stepper`)."""
+        if self._past_deadline(goal, now):
             self._hold_measured(goal.phase)
             why = " (the default: no deadline given)" if goal.default_deadline else ""
             return self._finish(GoalStatus.DEADLINE_EXCEEDED, f"not reached within {goal.deadline:.3g} s{why}", now)
@@ -378,7 +417,7 @@ class HandController:
                     return None
                 self._begin_motion(goal, now)
             if goal.stage == "moving":
-                outcome = self._judge(goal, now) if judge else None
+                outcome, verdict = verdict or (self._judge(goal, now) if judge else None), None
                 if outcome is None:
                     return None
                 status, reason = outcome
@@ -399,44 +438,54 @@ class HandController:
     def _begin_motion(self, goal: Goal, now: float) -> None:
         assert self.measured is not None
         phase = goal.phase
+        joints = phase.index
         # Start from where the hand is: after a grasp the reference may sit inside the object, ahead of the
         # blocked joints, and a trajectory from there would first push on.
         # Clipped, so that the whole path (start → target, both inside the limits) stays inside them.
-        goal.start = clamp(self.measured[phase.index], self.lower[phase.index], self.upper[phase.index])
-        goal.delta = phase.target - goal.start
-        velocity = self.velocity[phase.joints]
+        start = clamp(self.measured[joints], self.lower[joints], self.upper[joints])
+        velocity = self.velocity[joints]
         if goal.request.max_velocity is not None:
             velocity = np.minimum(velocity, goal.request.max_velocity)
-        goal.duration = float(np.max(PEAK_VELOCITY_FACTOR * np.abs(phase.target - goal.start) / velocity,
-                                     initial=0.0))
-        goal.tolerance = self.tolerance[phase.joints]
+        duration = float(np.max(PEAK_VELOCITY_FACTOR * np.abs(phase.target - start) / velocity, initial=0.0))
+        start_row, target = self._row(joints, start), self._row(joints, phase.target)
+        goal.motion = Motion(start_row, target - start_row, target, self._row(joints, self.tolerance[joints], np.inf),
+                             self._row(joints, True, False), now, duration)
         goal.best_error, goal.last_progress_at, goal.holding = math.inf, now, False
         goal.samples_without_progress, goal.judged_at = 0, now
         goal.stage, goal.stage_since = "moving", now
         phase.started_ns = time.time_ns()
 
+    def _row(self, joints: np.ndarray, values: np.ndarray | bool, fill: float | bool = 0.0) -> np.ndarray:
+        """``values`` at ``joints``, ``fill`` at the hand's other actuated joints."""
+        row = np.full(len(self.names), fill)
+        row[joints] = values
+        return row
+
     def _setpoint(self, now: float) -> JointSetpoint:
         assert self.reference is not None
         goal = self.goal
-        max_effort = None
         # The reference never leaves the limits: every write keeps it inside them (see _hold_measured and
         # _begin_motion), which spares a clip per tick.
-        reference = self.reference
         if goal is not None and goal.stage == "moving":
-            tau = 1.0 if goal.duration <= 0 else (now - goal.stage_since) / goal.duration
-            reference[goal.phase.index] = goal.start + minimum_jerk(tau) * goal.delta
+            motion = goal.motion
+            assert motion is not None
+            tau = np.array(1.0 if motion.duration <= 0 else (now - motion.since) / motion.duration)
+            np.copyto(self.reference, motion.start + minimum_jerk(tau) * motion.delta, where=motion.moving)
+        return self._setpoint_message(self.reference.tolist())
+
+    def _setpoint_message(self, position: list[float]) -> JointSetpoint:
+        """The set-point of ``position`` (the reference), with the running goal's limits."""
+        goal = self.goal
+        max_effort = max_velocity = None
         if goal is not None and goal.request.max_effort is not None:
             limit = self.effort.copy()
             limit[goal.phase.index] = np.minimum(limit[goal.phase.index], goal.request.max_effort)
             max_effort = limit.tolist()
-        max_velocity = None
         if goal is not None and goal.request.max_velocity is not None:
             max_velocity = np.minimum(self.velocity, goal.request.max_velocity).tolist()
         self.seq += 1
-        return JointSetpoint(
-            self.hand, self.seq, time.time_ns(), list(self.names), self.reference.tolist(),
-            goal.goal_id if goal else None, None, max_effort, max_velocity,
-        )
+        return JointSetpoint(self.hand, self.seq, time.time_ns(), self.names, position,
+                             goal.goal_id if goal else None, None, max_effort, max_velocity)
 
     def _hold_measured(self, phase: Phase) -> None:
         """Set the reference of the phase's joints to where they are (inside the limits)."""
@@ -446,13 +495,18 @@ class HandController:
 
     def _judge(self, goal: Goal, now: float) -> tuple[GoalStatus, str] | None:
         """The outcome of the current motion, or None while it goes on."""
-        assert self.measured is not None and self.reference is not None
-        joints, target = goal.phase.index, goal.phase.target
-        measured = self.measured[joints]
-        error = np.abs(target - measured)
-        if now - goal.stage_since >= goal.duration and (error <= goal.tolerance).all():
+        assert self.measured is not None and goal.motion is not None
+        motion = goal.motion
+        error = np.abs(motion.target - self.measured)
+        within = bool((error <= motion.tolerance).all())
+        return self._verdict(goal, now, within, float(np.where(motion.moving, error, 0.0).sum()))
+
+    def _verdict(self, goal: Goal, now: float, within: bool, total: float) -> tuple[GoalStatus, str] | None:
+        """The outcome of the current motion, its joints all ``within`` tolerance of their target or not,
+        ``total`` away from it (the sum over its joints); None while it goes on."""
+        assert goal.motion is not None
+        if within and now - goal.motion.since >= goal.motion.duration:
             return GoalStatus.SUCCEEDED, ""
-        total = float(error.sum())
         if now - goal.judged_at > JUDGE_GAP_S:
             # Not judged for a while (this commander or the HAL's stream stalled, the link came back): the hand
             # had no set-points to follow, so its progress is timed from now.
@@ -465,11 +519,19 @@ class HandController:
         maybe_stuck = now - goal.last_progress_at >= STALL_SECONDS and goal.samples_without_progress >= STALL_SAMPLES
         if goal.holding or not (self.stalled or maybe_stuck):
             return None  # the common case, kept cheap: nothing can have stalled
+        return self._judge_blocked(goal, now, maybe_stuck)
+
+    def _judge_blocked(self, goal: Goal, now: float, maybe_stuck: bool) -> tuple[GoalStatus, str] | None:
+        """The outcome of a motion that may be blocked (the HAL reports stalled joints, or no progress)."""
+        assert self.measured is not None and self.reference is not None
+        joints, target = goal.phase.index, goal.phase.target
+        measured = self.measured[joints]
+        tolerance = self.tolerance[joints]
         # A joint counts as blocked only while its reference is ahead of it, towards the target: a stall flag
         # left over from a previous grasp, or a joint moving away from the contact, does not.
         direction = np.sign(target - measured)
         lag = self.reference[joints] - measured
-        lagging = (np.abs(lag) > goal.tolerance) & (np.sign(lag) == direction)
+        lagging = (np.abs(lag) > tolerance) & (np.sign(lag) == direction)
         lagging_names = [self.names[i] for i, lags in zip(goal.phase.joints, lagging, strict=True) if lags]
         blocked = [n for n in lagging_names if n in self.stalled]
         if blocked:
@@ -523,8 +585,8 @@ class HandController:
         done = 0.0
         if goal.stage == "after":
             done = 1.0
-        elif goal.stage == "moving":
-            span = float(np.sum(np.abs(goal.phase.target - goal.start)))
+        elif goal.stage == "moving" and goal.motion is not None:
+            span = goal.motion.span
             remaining = float(np.sum(np.abs(goal.phase.target - self.measured[goal.phase.joints])))
             done = 1.0 if span <= 1e-12 else min(max(1.0 - remaining / span, 0.0), 1.0)
         return 100.0 * (goal.index + done) / len(goal.phases)
@@ -572,3 +634,94 @@ class HandController:
             return None
         closure = 100.0 * float((self.measured[phase.index] - start) @ span) / norm
         return max(float(np.interp(closure, action.aperture.closure, action.aperture.aperture)), 0.0)
+
+
+class MotionStack:
+    """The motions of several hands with as many joints, stacked as arrays (one row a hand); rebuilt only
+    when one of the motions changes (a phase begins, a goal ends), not every tick."""
+
+    def __init__(self) -> None:
+        self._motions: list[Motion] = []
+
+    def of(self, motions: list[Motion]) -> MotionStack:
+        if len(motions) != len(self._motions) or any(a is not b for a, b in zip(motions, self._motions, strict=True)):
+            self._motions = motions
+            self.start = np.array([m.start for m in motions])
+            self.delta = np.array([m.delta for m in motions])
+            self.target = np.array([m.target for m in motions])
+            self.tolerance = np.array([m.tolerance for m in motions])
+            self.moving = np.array([m.moving for m in motions])
+            self.since = np.array([m.since for m in motions])
+            self.duration = np.array([m.duration for m in motions])
+        return self
+
+
+class Stepper:
+    """Steps many hands in one tick: each hand's goal logic on its own, the motions of the moving hands with
+    as many joints (hands of one model) together, as rows of arrays — a few array operations per tick for
+    all of them instead of a dozen per hand.
+
+    The result for each hand is its `Tick`, or the exception its step raised (the other hands are stepped
+    all the same).
+    """
+
+    def __init__(self) -> None:
+        self._stacks: dict[int, MotionStack] = {}  # by number of joints
+
+    def step(self, controllers: Sequence[HandController], now: float, judge: bool = True) -> list[Tick | Exception]:
+        ticks: list[Tick | Exception | None] = []
+        moving: dict[int, list[tuple[int, HandController, bool]]] = {}
+        for k, controller in enumerate(controllers):
+            tick: Tick | Exception | None
+            try:
+                tick, fresh = controller._begin_tick(now, judge)
+            except Exception as e:
+                tick, fresh = e, False
+            ticks.append(tick)
+            if tick is None:
+                moving.setdefault(len(controller.names), []).append((k, controller, fresh))
+        for width, hands in moving.items():
+            done: list[Tick | Exception]
+            try:
+                done = self._move(hands, now, self._stacks.setdefault(width, MotionStack()))
+            except Exception:  # one hand's rows broke the batch: step each on its own, to tell which
+                done = [self._move_one(hand, now) for hand in hands]
+            for (k, _, _), tick in zip(hands, done, strict=True):
+                ticks[k] = tick
+        return [t if t is not None else Tick() for t in ticks]
+
+    @classmethod
+    def _move_one(cls, hand: tuple[int, HandController, bool], now: float) -> Tick | Exception:
+        try:
+            return cls._move([hand], now, MotionStack())[0]
+        except Exception as e:
+            return e
+
+    @staticmethod
+    def _move(hands: list[tuple[int, HandController, bool]], now: float, stack: MotionStack) -> list[Tick | Exception]:
+        """The ticks of hands whose goals are moving (none past its deadline)."""
+        goals = [controller.goal for _, controller, _ in hands]
+        motions = [goal.motion for goal in goals if goal is not None]
+        assert len(motions) == len(hands)
+        rows = stack.of(motions)  # type: ignore[arg-type]
+        tau = np.divide(now - rows.since, rows.duration, out=np.ones(len(hands)), where=rows.duration > 0)
+        reference = np.array([controller.reference for _, controller, _ in hands])
+        np.copyto(reference, rows.start + minimum_jerk(tau)[:, None] * rows.delta, where=rows.moving)
+        error = np.abs(rows.target - np.array([controller.measured for _, controller, _ in hands]))
+        within = (error <= rows.tolerance).all(axis=1).tolist()
+        total = np.where(rows.moving, error, 0.0).sum(axis=1).tolist()
+        positions = reference.tolist()
+        ticks: list[Tick | Exception] = []
+        for k, (_, controller, fresh) in enumerate(hands):
+            goal = goals[k]
+            assert goal is not None
+            try:
+                controller.reference = reference[k]
+                tick = Tick(controller._setpoint_message(positions[k]))
+                verdict = controller._verdict(goal, now, within[k], total[k]) if fresh else None
+                result = controller._advance(goal, now, verdict=verdict) if verdict is not None else None
+                controller._end_tick(tick, goal, now, result)
+                ticks.append(tick)
+            except Exception as e:
+                ticks.append(e)
+        return ticks

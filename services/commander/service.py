@@ -17,6 +17,7 @@ lost HAL until the HAL stays silent for RECOVERY_S: the links drop and come back
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import math
 import threading
@@ -38,7 +39,7 @@ from schemas.messages import (
     HandState,
     JournalEntry,
 )
-from services.commander.core import HandController, Tick
+from services.commander.core import HandController, Stepper, Tick
 from services.commander.journal import Journal, default_path
 from zee import bus
 from zee.cliargs import add_service_arguments, endpoint_text, open_session_from_args, positive
@@ -56,6 +57,7 @@ HAL_STALE_S = 2.0  # a goal whose HAL sends no state for this long (its token al
 SELF_STALL_S = 0.5  # the control loop did not run for this long: this commander was stalled, not its HALs
 RECOVERY_S = 2.0  # ... and a HAL token lost then counts as lost only if the HAL stays silent this long
 REPORT_INTERVAL_S = 60.0  # a hand's repeated trouble of one kind is logged at once, then once per interval
+STEP = Tick()  # (by identity) a hand to step: see CommanderService._check
 
 
 @dataclass
@@ -114,6 +116,7 @@ class CommanderService:
         self._wake = threading.Event()  # a hand became ready: re-plan the next tick
         self._order_changed = True  # the tick order (hands grouped by link) must be recomputed
         self._by_state_key: dict[str, HandSlot] = {}  # zee/<hand>/state -> its slot, for the state reader
+        self._stepper = Stepper()  # used by the control loop only
         self._rpc_keys = bus.KeyCache(session)  # each hand's rpc keys, so Zenoh routes its requests from a cache
         self.intruders = Intruders()  # states, models and catalogs refused for their source
         any_hand = self.space.all_hands
@@ -332,8 +335,7 @@ class CommanderService:
             for slot in due:
                 slot.next_ns += slot.period_ns
             self.states.drain(self._observe)
-            now = time.monotonic()
-            ticks = [(slot, tick) for slot in due if (tick := self._step(slot, now)) is not None]
+            ticks = self._step(due, time.monotonic())
             for k, (slot, tick) in enumerate(ticks):
                 last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
                 with slot.lock:
@@ -353,32 +355,55 @@ class CommanderService:
         with slot.lock:
             slot.controller.observe(state, time.monotonic())
 
-    def _step(self, slot: HandSlot, now: float) -> Tick | None:
-        """The hand's tick, or None when it has nothing to send (no HAL, or its states stopped)."""
-        try:
-            with slot.lock:
-                controller = slot.controller
-                if controller is None:
-                    return None
-                if slot.lost_at is not None and now - slot.lost_at > RECOVERY_S:
-                    slot.lost_at = None
-                    if not self.presence.is_alive(slot.hand):
-                        slot.hal_session = None  # its successor may be another session
-                        lost = controller.hal_lost(now)
-                        return Tick(results=[lost]) if lost is not None else None
-                if slot.stale(now):
-                    silent = now - controller.measured_at
-                    if controller.goal is None or silent <= HAL_STALE_S or now < self._doubt_until:
-                        return None
-                    why = f"hal stale: no state for {silent:.1f} s" if self.presence.is_alive(slot.hand) \
-                        else "hal lost"
-                    stale = controller.abort(why, now)
-                    return Tick(results=[stale]) if stale is not None else None
-                # Right after this commander stalled, its set-points may not reach the HAL yet: no stall verdicts.
-                tick = controller.step(now, judge=now >= self._doubt_until)
-        except Exception as e:  # one hand's failure must not stop the others' streams
-            return self._failed(slot, e, now)
-        return tick if tick.setpoint is not None or tick.feedback is not None or tick.results else None
+    def _step(self, due: list[HandSlot], now: float) -> list[tuple[HandSlot, Tick]]:
+        """The due hands' ticks, in their order, but for those with nothing to send (no HAL, its states
+        stopped). The hands are stepped together (`Stepper`), each under its lock."""
+        ticks: list[Tick | Exception | None] = []
+        stepped: list[int] = []  # the hands the stepper steps
+        with contextlib.ExitStack() as locks:
+            for slot in due:
+                locks.enter_context(slot.lock)
+                tick: Tick | Exception | None
+                try:
+                    tick = self._check(slot, now)
+                except Exception as e:
+                    tick = e
+                if tick is STEP:
+                    stepped.append(len(ticks))
+                ticks.append(tick)
+            controllers = [c for k in stepped if (c := due[k].controller) is not None]
+            # Right after this commander stalled, its set-points may not reach the HAL yet: no stall verdicts.
+            for k, tick in zip(stepped, self._stepper.step(controllers, now, judge=now >= self._doubt_until),
+                               strict=True):
+                ticks[k] = tick
+        out = []
+        for slot, tick in zip(due, ticks, strict=True):
+            if isinstance(tick, Exception):  # one hand's failure must not stop the others' streams
+                tick = self._failed(slot, tick, now)
+            if tick is not None and (tick.setpoint is not None or tick.feedback is not None or tick.results):
+                out.append((slot, tick))
+        return out
+
+    def _check(self, slot: HandSlot, now: float) -> Tick | None:
+        """Before a hand is stepped (``slot.lock`` held): STEP, or the tick it gets instead (None: nothing
+        to send, no HAL or its states stopped)."""
+        controller = slot.controller
+        if controller is None:
+            return None
+        if slot.lost_at is not None and now - slot.lost_at > RECOVERY_S:
+            slot.lost_at = None
+            if not self.presence.is_alive(slot.hand):
+                slot.hal_session = None  # its successor may be another session
+                lost = controller.hal_lost(now)
+                return Tick(results=[lost]) if lost is not None else None
+        if slot.stale(now):
+            silent = now - controller.measured_at
+            if controller.goal is None or silent <= HAL_STALE_S or now < self._doubt_until:
+                return None
+            why = f"hal stale: no state for {silent:.1f} s" if self.presence.is_alive(slot.hand) else "hal lost"
+            stale = controller.abort(why, now)
+            return Tick(results=[stale]) if stale is not None else None
+        return STEP
 
     def _failed(self, slot: HandSlot, error: Exception, now: float) -> Tick | None:
         """A hand's step raised: end its goal with the reason, re-read the hand from its next state."""
