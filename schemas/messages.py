@@ -145,6 +145,10 @@ class HandState(Message):
     contact_force: dict[str, float] = {}  # finger -> contact normal force on its fingertip, N (where measured)
 
     def __post_init__(self) -> None:
+        n = len(self.names)
+        if (len(self.position) == n and len(self.velocity) in (0, n) and len(self.effort) in (0, n)
+                and not self.stalled and not self.blocked_by and len(set(self.names)) == n):
+            return  # the usual state, checked in a few C calls: it arrives hundreds of times a second per hand
         _check_parallel(
             self.names,
             position=self.position,

@@ -88,6 +88,17 @@ def closure_for_aperture(action: PinchTight | PinchLoose, aperture: float) -> fl
     return 100.0
 
 
+class OwnSetpoint(JointSetpoint):
+    """A set-point this commander builds. Valid by construction — the model's joint names, positions inside finite
+    limits, limits from a validated request — so only its positions' finiteness is checked (one C call), not every
+    field as JointSetpoint does for a message from elsewhere (~3 µs a set-point). It encodes to the same bytes, and
+    the HAL validates it when it decodes it."""
+
+    def __post_init__(self) -> None:
+        if not math.isfinite(sum(self.position)):  # a NaN or an infinity anywhere makes the sum one
+            raise ValueError("`position` contains a non-finite value")
+
+
 @dataclass
 class Phase:
     action: str
@@ -484,8 +495,8 @@ class HandController:
         if goal is not None and goal.request.max_velocity is not None:
             max_velocity = np.minimum(self.velocity, goal.request.max_velocity).tolist()
         self.seq += 1
-        return JointSetpoint(self.hand, self.seq, time.time_ns(), self.names, position,
-                             goal.goal_id if goal else None, None, max_effort, max_velocity)
+        return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position,
+                           goal.goal_id if goal else None, None, max_effort, max_velocity)
 
     def _hold_measured(self, phase: Phase) -> None:
         """Set the reference of the phase's joints to where they are (inside the limits)."""
