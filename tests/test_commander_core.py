@@ -2,17 +2,27 @@
 
 from __future__ import annotations
 
+import contextlib
 from functools import cache
 from itertools import pairwise
 
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from schemas import ActionCatalog, HandInfo, PinchTight
+from schemas.catalog import Timed
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint, OnStall
-from services.commander.core import DEADLINE_FACTOR, DEADLINE_SLACK_S, HandController, closure_for_aperture
+from services.commander.core import (
+    DEADLINE_FACTOR,
+    DEADLINE_SLACK_S,
+    HandController,
+    Stepper,
+    Tick,
+    closure_for_aperture,
+)
 from services.extractor.extract import extract
 from zee.bus import RpcError
 from zee.hands import bundled
@@ -269,3 +279,79 @@ def test_abort_ends_the_goal_and_rereads_the_hand() -> None:
     assert result is not None and (result.goal_id, result.status) == (goal.goal_id, GoalStatus.ABORTED)
     assert controller.goal is None and controller.reference is None
     assert controller.on_state(state(controller, controller.open), 0.6).setpoint is not None  # serves again
+
+
+@cache
+def gripper() -> tuple[HandInfo, ActionCatalog]:
+    hand = HandModel(*bundled()["parallel_gripper"])
+    return hand.info("pg"), extract(hand, "pg").catalog
+
+
+def comparable(tick: Tick | Exception) -> object:
+    """A tick as plain data, without the wall-clock stamps two runs cannot share."""
+    assert not isinstance(tick, Exception), tick
+    stamps = {"stamp_ns", "started_ns", "finished_ns"}
+
+    def plain(value: object) -> object:
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items() if k not in stamps}
+        if isinstance(value, list):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(msgspec.to_builtins([tick.setpoint, tick.feedback, tick.results]))
+
+
+def test_hands_stepped_together_do_exactly_what_each_does_alone() -> None:
+    # Hands of two models, with every kind of goal, hands that follow, lag, stall, or send no state some ticks:
+    # a Stepper's tick of all of them is, bit for bit, each one's own step (HandController.step).
+    rng = np.random.default_rng(7)
+    models = [five()[1:], gripper()]
+    pairs = [tuple(HandController(*models[k % 2]) for _ in range(2)) for k in range(12)]
+    positions = [c.open.copy() for c, _ in pairs]
+    stepper, now, ticks_seen = Stepper(), 0.0, 0
+    for tick in range(600):
+        now = tick * 0.002 + float(rng.uniform(0, 1e-4))
+        for k, (together, alone) in enumerate(pairs):
+            catalog = models[k % 2][1]
+            if tick % 150 == k or (together.goal is None and rng.random() < 0.05):
+                action = catalog.actions[int(rng.integers(len(catalog.actions)))]
+                limits = {"max_velocity": float(rng.uniform(0.05, 3))} if rng.random() < 0.3 else {}
+                if rng.random() < 0.2:
+                    limits["max_effort"] = float(rng.uniform(0.1, 2))
+                closure = None if isinstance(action, Timed) else float(rng.uniform(0, 100))
+                request = GraspGoal(action.name, action.elements, closure=closure,
+                                    on_stall=list(OnStall)[int(rng.integers(3))], **limits)
+                for c in (together, alone):
+                    with contextlib.suppress(RpcError):
+                        c.start(request, now, goal_id=f"g{tick}-{k}")
+            if rng.random() < 0.9:  # a state most ticks: following, lagging, or blocked with the joints stalled
+                stalled = [] if rng.random() < 0.8 else [together.names[int(rng.integers(len(together.names)))]]
+                for c in (together, alone):
+                    c.observe(state(c, positions[k], stalled), now)
+        stepped = stepper.step([together for together, _ in pairs], now)
+        for k, (_, alone) in enumerate(pairs):
+            mine = alone.step(now)
+            assert comparable(stepped[k]) == comparable(mine), (tick, k)
+            ticks_seen += mine.setpoint is not None
+            if mine.setpoint is not None and rng.random() < 0.7:
+                positions[k] = positions[k] + rng.uniform(0.3, 1.0) * (np.array(mine.setpoint.position) - positions[k])
+    assert ticks_seen > 0.8 * 600 * len(pairs)
+
+
+def test_a_hand_whose_step_fails_leaves_the_others_stepped() -> None:
+    _, info, catalog = five()
+    hands = [HandController(info, catalog) for _ in range(3)]
+    for c in hands:
+        c.on_state(state(c, c.open), 0.0)
+        c.start(GraspGoal("trig", ["index"], closure=100.0), 0.0)
+
+    def broken(position: list[float]) -> JointSetpoint:
+        raise ZeroDivisionError("injected")
+
+    hands[1]._setpoint_message = broken  # type: ignore[method-assign]
+    ticks = Stepper().step(hands, 0.01)
+    assert isinstance(ticks[1], ZeroDivisionError)
+    for k in (0, 2):
+        tick = ticks[k]
+        assert isinstance(tick, Tick) and tick.setpoint is not None and tick.setpoint.goal_id == hands[k].goal.goal_id
