@@ -12,7 +12,7 @@ from schemas import AnyAction, HandInfo
 from schemas.catalog import Composed, Generic, InnerAction, SingleJointMultipleTips, Timed, TimedStep
 from schemas.custom import ComposedDefinition, Definition, GenericDefinition, TimedDefinition
 from schemas.messages import ErrorCode
-from zee.bus import RpcError
+from zee.errors import RpcError
 
 
 class ActionIndex:

@@ -46,7 +46,6 @@ import zenoh.ext
 
 from schemas.messages import (
     JSON_ENCODER,
-    KEY_CHUNK_RE,
     MSGPACK_ENCODER,
     ErrorCode,
     ErrorReply,
@@ -54,7 +53,8 @@ from schemas.messages import (
     msgpack_decoder,
 )
 from zee import credentials
-from zee.errors import ZeeError
+from zee.errors import RpcError, ZeeError
+from zee.keys import InvalidHandId, InvalidKeyChunk, validate_chunk, validate_hand_id
 from zee.provenance import source_of
 
 __all__ = [
@@ -88,6 +88,7 @@ __all__ = [
     "decode_payload",
     "embedded_config",
     "encode_payload",
+    "error_reply",
     "free_port",
     "loopback",
     "open_session",
@@ -321,29 +322,6 @@ def open_session(
 RPC_NAMES = ("grasp", "cancel", "define", "undefine", "list", "describe")
 
 
-class InvalidKeyChunk(ValueError):
-    """A name that must be exactly one Zenoh key chunk is not."""
-
-
-class InvalidHandId(InvalidKeyChunk):
-    pass
-
-
-def validate_chunk(value: str, what: str = "name") -> str:
-    """Return ``value`` if it is one key chunk (non-empty, no ``/ * $ # ?`` or whitespace)."""
-    if not isinstance(value, str) or not KEY_CHUNK_RE.match(value) or len(value) > 128:
-        raise InvalidKeyChunk(f"invalid {what} {value!r}: need one key chunk without / * $ # ? or spaces")
-    return value
-
-
-def validate_hand_id(hand: str) -> str:
-    """Return ``hand`` if it is a valid hand id, else raise :class:`InvalidHandId`."""
-    try:
-        return validate_chunk(hand, "hand id")
-    except InvalidKeyChunk as e:
-        raise InvalidHandId(str(e)) from None
-
-
 def _validate_prefix(prefix: str) -> str:
     prefix = prefix.strip("/")
     for chunk in prefix.split("/") if prefix else ():
@@ -510,31 +488,29 @@ class LogThrottle:
 # =========================================================================== RPC (queryables)
 
 
-class RpcError(Exception):
-    """A request failed with a typed :class:`ErrorCode`.
-
-    Raise it inside an :func:`rpc_handler` to send that error reply; :func:`call` raises it.
-    """
-
-    def __init__(self, code: ErrorCode | str, message: str = "") -> None:
-        self.code = ErrorCode(code)
-        self.message = message
-        super().__init__(f"{self.code.value}: {message}" if message else self.code.value)
-
-    def to_reply(self) -> ErrorReply:
-        return ErrorReply(code=self.code, message=self.message)
-
-
 RpcHandler = Callable[[Req, zenoh.Query], Any]
 
 
 MAX_ERROR_MESSAGE = 400  # characters: room for any real reason, never a whole echoed input
 
 
-def _reply_error(query: zenoh.Query, err: ErrorReply, fmt: WireFormat) -> None:
-    if len(err.message) > MAX_ERROR_MESSAGE:
-        err = ErrorReply(code=err.code, message=err.message[:MAX_ERROR_MESSAGE] + " … (cut)")
-    payload, encoding = encode_payload(err, fmt)
+def error_reply(exc: Exception) -> ErrorReply:
+    """The one mapping of an error to the wire: a :class:`ZeeError` is sent as its ``reply_code`` and
+    ``message``, an undecodable or invalid request as ``bad_request``, anything else as ``internal``
+    (naming its type: the service's log has the traceback). Messages are cut to :data:`MAX_ERROR_MESSAGE`."""
+    if isinstance(exc, ZeeError):
+        code, message = exc.reply_code, exc.message
+    elif isinstance(exc, msgspec.DecodeError | msgspec.ValidationError):
+        code, message = ErrorCode.BAD_REQUEST, str(exc)
+    else:
+        code, message = ErrorCode.INTERNAL, f"{type(exc).__name__}: {exc}"
+    if len(message) > MAX_ERROR_MESSAGE:
+        message = message[:MAX_ERROR_MESSAGE] + " … (cut)"
+    return ErrorReply(code=code, message=message)
+
+
+def _reply_error(query: zenoh.Query, exc: Exception, fmt: WireFormat) -> None:
+    payload, encoding = encode_payload(error_reply(exc), fmt)
     try:
         query.reply_err(payload, encoding=encoding)
     except Exception:
@@ -550,8 +526,9 @@ def rpc_handler(
     The request is decoded as msgpack or JSON (by the query's encoding, else by sniffing; an empty
     payload is read as ``{}``, so requests whose fields all have defaults need no payload). The
     reply goes back in the request's format. A decode or validation failure replies
-    ``bad_request``; :class:`RpcError` raised by the handler replies its code; any other exception
-    is logged and replies ``internal``. Nothing ever propagates into Zenoh.
+    ``bad_request``; a :class:`ZeeError` raised by the handler (e.g. :class:`RpcError`) replies its
+    ``reply_code`` (see :func:`error_reply`); any other exception is logged and replies ``internal``.
+    Nothing ever propagates into Zenoh.
 
     ``reply_key`` is the key replies are sent on; give the queryable's own key when it is served
     under a wildcard query (the query's key expression may itself contain wildcards).
@@ -574,18 +551,20 @@ def rpc_handler(
                         else decode_payload(data, request_type, fmt)
                     )
                 except (msgspec.DecodeError, msgspec.ValidationError) as e:
-                    _reply_error(query, ErrorReply(code=ErrorCode.BAD_REQUEST, message=str(e)), fmt)
+                    _reply_error(query, e, fmt)
                     return
                 try:
                     reply = handler(request, query)
-                except RpcError as e:
-                    _reply_error(query, e.to_reply(), fmt)
+                except ZeeError as e:  # refused on purpose: the reply says why, the log need not
+                    if e.reply_code == ErrorCode.INTERNAL:
+                        log.warning("rpc handler %s on %s: %s", name, query.key_expr, e)
+                    _reply_error(query, e, fmt)
                     return
                 payload, encoding = encode_payload(reply, fmt)
                 query.reply(reply_key or query.key_expr, payload, encoding=encoding)
             except Exception as e:
                 log.exception("rpc handler %s failed on %s", name, query.key_expr)
-                _reply_error(query, ErrorReply(code=ErrorCode.INTERNAL, message=f"{type(e).__name__}: {e}"), fmt)
+                _reply_error(query, e, fmt)
 
         return callback
 

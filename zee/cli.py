@@ -30,8 +30,9 @@ from zee.cliargs import (
     positive,
 )
 from zee.client import HandClient
-from zee.discovery import Unreachable, need, settle, wait_alive
+from zee.discovery import need, settle, wait_alive
 from zee.errors import ZeeError
+from zee.exitcodes import EXIT_CODES, EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, run_command
 from zee.handinput import HandOptions
 from zee.hands import DEFAULT_HAND, bundled
 from zee.lifecycle import AlreadyServed
@@ -43,19 +44,6 @@ if TYPE_CHECKING:
 stdout: Console = console()
 stderr: Console = console(stderr=True)
 
-# Exit codes of every command (listed in `zee --help` and the README).
-EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran and the answer is no: a goal that did not succeed, a service not alive
-EXIT_USAGE = 2  # bad arguments or input, refused before anything was sent
-EXIT_REFUSED = 3  # the service answered and said no (a typed reason: unknown_action, out_of_range, ...)
-EXIT_UNREACHABLE = 4  # nothing answered: no such service on the bus, or no reply in time
-EXIT_CODES = """exit codes:
-  0  done (a goal succeeded or holds an object)
-  1  the answer is no: a goal that did not succeed, a service not alive, no such action
-  2  bad arguments or input (nothing was sent)
-  3  refused by the service, with a typed reason (unknown_action, out_of_range, exists, ...)
-  4  unreachable: nothing serves the hand on the bus (is `zee up` running?), or no reply in time
-130  interrupted (Ctrl-C)"""
 
 
 def resolve_hand(urdf: str | None, srdf: str | None) -> tuple[Path, Path | None]:
@@ -652,12 +640,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-UNREACHABLE_CODES = (bus.ErrorCode.TIMEOUT, bus.ErrorCode.UNAVAILABLE)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
             return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
         parser = build_parser()
@@ -665,23 +651,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_OK
-        run: Callable[[argparse.Namespace], int] = args.run
-        return run(args)
-    except Unreachable as exc:
-        print(f"zee: unreachable: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (ZeeError, msgspec.ValidationError) as exc:
-        print(f"zee: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except bus.RpcError as exc:
-        unreachable = exc.code in UNREACHABLE_CODES
-        print(f"zee: {'unreachable' if unreachable else 'refused'}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE if unreachable else EXIT_REFUSED
-    except (TimeoutError, RuntimeError) as exc:
-        print(f"zee: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    except KeyboardInterrupt:
-        return 130
+        command: Callable[[argparse.Namespace], int] = args.run
+        return command(args)
+
+    return run_command(run)
 
 
 if __name__ == "__main__":

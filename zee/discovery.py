@@ -14,17 +14,11 @@ import time
 
 import zenoh
 
-from zee.errors import ZeeError
+from zee.errors import Unreachable
 
 __all__ = ["Unreachable", "need", "settle", "wait_alive", "wait_served"]
 
 POLL_S = 0.005
-
-
-class Unreachable(ZeeError):
-    """What a command needs is not on the bus (no token, nothing serving the key) within its timeout."""
-
-    code = "unreachable"
 
 
 def wait_alive(session: zenoh.Session, key: str, timeout: float) -> bool:

@@ -1,20 +1,57 @@
-"""Typed errors. Every bad input to zee raises one of these; nothing else escapes to users."""
+"""Typed errors: the one root, :class:`ZeeError`, of every error zee raises on purpose.
+
+Every error has a stable, machine-readable ``code`` and the :class:`~schemas.messages.ErrorCode` it is sent as
+when a service refuses a request with it (``reply_code``; the transport, ``zee.bus``, does that mapping once).
+This module imports no transport, so the pure cores (model, extraction, the commander's and the HAL's cores)
+raise these without pulling in Zenoh.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from schemas.messages import ErrorCode
+
 
 class ZeeError(Exception):
-    """Base of every error zee reports to a user. `code` is stable and machine-readable."""
+    """Base of every error zee reports to a user. `code` is stable and machine-readable; `message` is the
+    human text (also what an error reply carries); `reply_code` is the wire code a service answers with."""
 
-    code = "error"
+    code: str = "error"
+    reply_code: ErrorCode = ErrorCode.INTERNAL
+
+    def __init__(self, message: str = "") -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class RpcError(ZeeError):
+    """A request refused (or unanswered) with a wire :class:`~schemas.messages.ErrorCode`: what a core raises to
+    refuse a request, what ``zee.bus.call`` raises for an error reply. ``code`` is that wire code."""
+
+    code: ErrorCode
+    reply_code: ErrorCode
+
+    def __init__(self, code: ErrorCode | str, message: str = "") -> None:
+        super().__init__(message)
+        self.code = self.reply_code = ErrorCode(code)
+
+    def __str__(self) -> str:
+        return f"{self.code.value}: {self.message}" if self.message else self.code.value
+
+
+class Unreachable(ZeeError):
+    """What a command needs is not on the bus (no token, nothing serving the key) within its timeout."""
+
+    code = "unreachable"
+    reply_code = ErrorCode.UNAVAILABLE
 
 
 class HandDescriptionError(ZeeError):
     """A URDF/SRDF/xacro/definition file is unusable. Names the file, line and element where known."""
 
     code = "bad_description"
+    reply_code = ErrorCode.BAD_REQUEST
 
     def __init__(
         self,
@@ -77,3 +114,4 @@ class LimitExceeded(HandDescriptionError):
     """An input is larger than zee's configured limit (see zee/limits.py); the message says how to raise it."""
 
     code = "limit_exceeded"
+    reply_code = ErrorCode.LIMIT_EXCEEDED

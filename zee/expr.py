@@ -12,7 +12,8 @@ import math
 import operator
 from collections.abc import Callable
 
-from zee.errors import LimitExceeded
+from schemas.messages import ErrorCode
+from zee.errors import LimitExceeded, ZeeError
 from zee.limits import EXPRESSION_CHARS, EXPRESSION_DEPTH
 
 Fn = Callable[[float], float]
@@ -37,8 +38,11 @@ _FUNCTIONS: dict[str, Callable[[float], float]] = {
 _CONSTANTS = {"pi": math.pi, "e": math.e}
 
 
-class ExpressionError(ValueError):
-    """The text is not an expression of `x` that zee accepts."""
+class ExpressionError(ZeeError, ValueError):
+    """The text is not an expression of `x` that zee accepts (a ValueError too, as it always was)."""
+
+    code = "bad_expression"
+    reply_code = ErrorCode.BAD_REQUEST
 
 
 def compile_expression(text: str) -> Fn:

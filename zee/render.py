@@ -42,6 +42,7 @@ import numpy as np
 
 from schemas.catalog import ActionCatalog, Contact, MultiPinchTight, PinchLoose, PinchTight
 from zee.errors import ZeeError
+from zee.exitcodes import run_command
 
 # matplotlib, pinocchio and the hand model are imported where they are used: `zee --help` and every other
 # subcommand import this module to list `render`, and should not pay for them.
@@ -736,11 +737,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="zee")
     add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["render", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.run(args))
-    except ZeeError as exc:
-        print(f"zee render: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.run(args), "zee render")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ from schemas.messages import GoalFeedback, GoalStatus, GraspGoal, HandState
 from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
+from zee.exitcodes import run_command
 from zee.render import HandPoser, choose_view, kind_of
 
 # viser, pinocchio, the hand model and the client are imported where they are used, so that listing `view`
@@ -475,11 +476,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["view", *(sys.argv[1:] if argv is None else argv)])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s viewer %(levelname)s %(message)s")
-    try:
-        return int(args.run(args))
-    except ZeeError as exc:
-        print(f"zee view: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.run(args), "zee view")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from schemas.messages import (
     PhaseResult,
 )
 from zee.actions import ActionIndex
-from zee.bus import RpcError
+from zee.errors import RpcError
 
 # No progress for this long while the reference is ahead, and no contact reported → stalled ... (A contact the
 # HAL reports ends a closing motion at once; this only catches joints that stop without one, so it can afford

@@ -19,9 +19,8 @@ from schemas import ActionCatalog, AnyAction, HandInfo
 from schemas.custom import Definition, DefinitionFile
 from schemas.messages import ErrorCode
 from zee.actions import Resolver, definition_of
-from zee.bus import RpcError
 from zee.catalog_io import CatalogFileError, read_structured, to_yaml, write_atomic
-from zee.errors import LimitExceeded
+from zee.errors import LimitExceeded, RpcError
 from zee.limits import DEFINITIONS
 
 log = logging.getLogger("zee.extractor")

@@ -42,6 +42,7 @@ import numpy.typing as npt
 import zmq
 
 from schemas.messages import Fault
+from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, Hal, JointLimit, Reference, Sensed
 from zee.model import HandModel
 
@@ -122,11 +123,12 @@ def fault_code_of(exc: BaseException) -> HeriFault:
     return HeriFault.PROTOCOL_ERROR
 
 
-class XBot2Unavailable(RuntimeError):
+class XBot2Unavailable(ZeeError, RuntimeError):
     """Raised by ``sense()`` only while the hand has never been read (there is nothing to report)."""
 
     def __init__(self, fault: Fault) -> None:
         super().__init__(f"{fault.code}: {fault.message}")
+        self.code = fault.code
         self.fault = fault
 
 

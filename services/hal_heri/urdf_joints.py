@@ -13,6 +13,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from typing import Final
 
+from zee.errors import HandDescriptionError
+
 # AMBIGUOUS: URDF allows a <limit> without a usable velocity (0 or absent); an emulator still
 # needs a finite slew rate, so such joints move at this default (rad/s or m/s).
 DEFAULT_VELOCITY_LIMIT: Final = 1.0
@@ -23,8 +25,10 @@ _MOVING_TYPES: Final = frozenset({"revolute", "continuous", "prismatic"})
 _EXCLUDED_TYPES: Final = frozenset({"fixed", "floating"})
 
 
-class UrdfError(ValueError):
-    """The URDF cannot be used to derive a joint list."""
+class UrdfError(HandDescriptionError, ValueError):
+    """The URDF cannot be used to derive a joint list (a ValueError too, as it always was)."""
+
+    code = "invalid_urdf"
 
 
 @dataclass(frozen=True)

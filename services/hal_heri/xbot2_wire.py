@@ -26,13 +26,17 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
+from zee.errors import ZeeError
+
 # --------------------------------------------------------------------------------------------
 # Errors
 # --------------------------------------------------------------------------------------------
 
 
-class XBot2ProtocolError(Exception):
+class XBot2ProtocolError(ZeeError):
     """Base of every error raised for malformed or failed XBot2 ZeroMQ traffic."""
+
+    code = "xbot2_protocol"
 
 
 class LengthMismatchError(XBot2ProtocolError, ValueError):

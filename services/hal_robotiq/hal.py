@@ -44,6 +44,7 @@ from typing import ClassVar
 import numpy as np
 
 from schemas.messages import Fault
+from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, Hal, JointLimit, Reference, Sensed
 from zee.model import HandModel
 
@@ -82,11 +83,12 @@ FATAL_GRIPPER = frozenset(gripper_fault_code(c) for c in GripperFault
                           if fault_class(c) == FaultClass.MAJOR or c == GripperFault.OVER_TEMPERATURE)
 
 
-class RobotiqUnavailable(RuntimeError):
+class RobotiqUnavailable(ZeeError, RuntimeError):
     """Raised by ``sense()`` while the gripper was never read (the base publishes its fault)."""
 
     def __init__(self, fault: Fault) -> None:
         super().__init__(f"{fault.code}: {fault.message}")
+        self.code = fault.code
         self.fault = fault
 
 

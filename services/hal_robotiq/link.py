@@ -16,6 +16,8 @@ from pymodbus.client import ModbusSerialClient, ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException
 from pymodbus.framer import FramerRTU
 
+from zee.errors import ZeeError
+
 from .registers import BAUDRATE, COMMAND_ADDRESS, REGISTERS, SLAVE_ID, STATUS_ADDRESS, Command, Status
 
 __all__ = ["LinkError", "LinkFault", "ModbusLink", "Target"]
@@ -33,7 +35,11 @@ class LinkFault(enum.StrEnum):
     EXCEPTION = "robotiq_exception"  # the device answered with a Modbus exception code
 
 
-class LinkError(Exception):
+class LinkError(ZeeError):
+    """A failed Modbus transaction; ``code`` is its :class:`LinkFault`, ``detail`` the reason alone."""
+
+    code: LinkFault
+
     def __init__(self, code: LinkFault, message: str) -> None:
         super().__init__(f"{code}: {message}")
         self.code = code
