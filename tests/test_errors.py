@@ -107,12 +107,21 @@ def _refuse(goal: GraspGoal, _query: zenoh.Query) -> GoalAccepted:
     return GoalAccepted(goal_id="ok")
 
 
+def _served(session: zenoh.Session, key: str) -> bool:
+    try:
+        return bus.call(session, key, GraspGoal(action="t", elements=["h1"], closure=1.0), GoalAccepted).goal_id == "ok"
+    except RpcError as e:
+        if e.code != ErrorCode.UNAVAILABLE:
+            raise
+        return False
+
+
 def test_a_handlers_zee_error_arrives_as_its_code(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = bus.KeySpace().hand("h1").rpc("grasp")
     qbl = bus.declare_rpc(a, key, GraspGoal, _refuse)
     try:
-        assert eventually(lambda: bus.call(b, key, GraspGoal(action="t", elements=["h1"], closure=1.0), GoalAccepted))
+        assert eventually(lambda: _served(b, key))
         with pytest.raises(RpcError) as e:
             bus.call(b, key, GraspGoal(action="t", elements=["a b"], closure=1.0), GoalAccepted)
         assert e.value.code == ErrorCode.BAD_REQUEST and "invalid hand id 'a b'" in e.value.message

@@ -36,6 +36,7 @@ import zenoh
 from schemas.messages import Fault, FaultCode, HalInfo, JointSetpoint
 from zee import bus
 from zee.halcore import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, HalCore, JointLimit, Reference, Sensed
+from zee.keys import HAL_INFO
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import source_of
 
@@ -56,7 +57,7 @@ log = logging.getLogger("zee.hal")
 
 
 
-HAL_INFO_SUFFIX = "hal/info"
+HAL_INFO_SUFFIX = HAL_INFO  # kept for importers of zee.hal
 
 
 def hal_info_key(keys: bus.HandKeys) -> str:
@@ -65,7 +66,7 @@ def hal_info_key(keys: bus.HandKeys) -> str:
     A queryable rather than a second liveliness token: ``alive/hal`` stays the one presence key,
     and the description is only fetched by those who ask (``zee ls``).
     """
-    return f"{keys.base}/{HAL_INFO_SUFFIX}"
+    return keys.hal_info
 
 
 def query_hal_infos(session: zenoh.Session, key: str, timeout: float) -> dict[str, HalInfo]:
