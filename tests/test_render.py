@@ -14,6 +14,7 @@ import pytest
 from conftest import ROOT, extraction, load_hand
 from PIL import Image
 
+from tests.handtext import URDF
 from zee import render
 from zee.catalog_io import write_catalog
 from zee.errors import ZeeError
@@ -162,3 +163,40 @@ def test_a_catalog_of_another_hand_is_refused() -> None:
     foreign = extraction("bundled:five_finger").catalog.actions[0]
     with pytest.raises(ZeeError, match="not an actuated joint"):
         render.action_configuration(gripper, foreign)
+
+
+def prefixed_tiny_hand(directory: Path) -> Path:
+    """The tiny test hand as a .xacro whose every name starts with the argument `prefix`."""
+    prefixed = URDF.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
+        'joint="', 'joint="$(arg prefix)')
+    xacro = directory / "tiny.urdf.xacro"
+    xacro.write_text(prefixed.replace('<robot name="$(arg prefix)tiny">', '<robot name="tiny" '
+                                      'xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:arg name="prefix" '
+                                      'default=""/>'))
+    return xacro
+
+
+def test_xacro_arguments_reach_the_drawn_hand(tmp_path: Path) -> None:
+    """`zee render` takes the hand-description options every command that loads a hand takes (#12)."""
+    xacro = prefixed_tiny_hand(tmp_path)
+    out = tmp_path / "pinch.png"
+    action = ["--action", "single_joint_multiple_tips_2", "--elements", "l_left_joint", "-o", str(out)]
+    assert render.main([str(xacro), "--xacro-arg", "prefix:=l_", *action]) == 0
+    assert decode(out.read_bytes()).shape[:2] == (render.SINGLE_PX[1], render.SINGLE_PX[0])
+    assert render.main([str(xacro), *action]) == 2  # without the argument the joint is 'left_joint'
+
+
+def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> None:
+    from services.extractor.service import HandSource
+    from zee import bus
+    from zee.handinput import HandOptions
+    from zee.viewer import Viewer
+
+    xacro = prefixed_tiny_hand(tmp_path)
+    with bus.open_session(bus.peer_config([bus.loopback(bus.free_port())])) as session:
+        viewer = Viewer(session, [HandSource.parse(f"tiny={xacro}")], port=bus.free_port(),
+                        options=HandOptions(xacro_args=("prefix:=l_",)))
+        try:
+            assert viewer.scenes["tiny"].model.actuated == ["l_left_joint"]
+        finally:
+            viewer.close()

@@ -43,6 +43,7 @@ import numpy as np
 from schemas.catalog import ActionCatalog, Contact, MultiPinchTight, PinchLoose, PinchTight
 from zee.errors import ZeeError
 from zee.exitcodes import run_command
+from zee.handinput import HandOptions
 
 # matplotlib, pinocchio and the hand model are imported where they are used: `zee --help` and every other
 # subcommand import this module to list `render`, and should not pay for them.
@@ -682,7 +683,6 @@ def cmd_render(args: argparse.Namespace) -> int:
     import time
 
     from zee.cli import resolve_hand  # at call time: zee.cli imports this module
-    from zee.model import HandModel
 
     if args.sim:  # the physics scene through MuJoCo's offscreen renderer
         from services.hal_mujoco.service import render_scene
@@ -690,7 +690,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return render_scene(args.urdf, args.srdf, args.sim, args.output)
     urdf, srdf = resolve_hand(args.urdf, args.srdf)
     start = time.perf_counter()
-    hand = HandModel(urdf, srdf, open_state=args.open_state)
+    hand = HandOptions.from_args(args).load(urdf, srdf, open_state=args.open_state)
     catalog = _load_catalog(hand, args.catalog)
     if args.action:
         action = select_action(catalog, args.action, args.elements)
@@ -730,6 +730,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--open-state", default="open", metavar="NAME", help="SRDF group_state used as the open pose")
     p.add_argument("--sim", metavar="SCENE", help="instead: a picture of this hal_mujoco scene (file or shipped "
                    "name; the hand is the scene's unless given) through MuJoCo's offscreen renderer")
+    HandOptions.add_arguments(p)
     p.set_defaults(run=cmd_render)
 
 

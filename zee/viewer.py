@@ -35,6 +35,7 @@ from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
 from zee.exitcodes import run_command
+from zee.handinput import HandOptions
 from zee.keys import CATALOG, MODEL, STATE
 from zee.render import HandPoser, choose_view, kind_of
 
@@ -191,7 +192,7 @@ class Viewer:
     """The web page: hands from `sources` drawn in 3D, every alive hand listed and commandable."""
 
     def __init__(self, session: zenoh.Session, sources: Sequence[HandSource], host: str = "127.0.0.1",
-                 port: int = 8080, space: bus.KeySpace | None = None) -> None:
+                 port: int = 8080, space: bus.KeySpace | None = None, options: HandOptions | None = None) -> None:
         import viser
 
         self.session = session
@@ -206,7 +207,7 @@ class Viewer:
         self.scenes: dict[str, HandScene] = {}
         self.panels: dict[str, HandPanel] = {}
         self.clients: dict[str, HandClient] = {}
-        self._build_scenes(sources)
+        self._build_scenes(sources, options or HandOptions())
         self.intro = self.server.gui.add_markdown(self._intro_text(), order=0)
         self._declared: list[Any] = [
             bus.declare_latched_messages(session, self.space, MODEL, HandInfo, self._on_description),
@@ -224,10 +225,10 @@ class Viewer:
 
     # -------------------------------------------------------------------------------------------- setup
 
-    def _build_scenes(self, sources: Sequence[HandSource]) -> None:
+    def _build_scenes(self, sources: Sequence[HandSource], options: HandOptions) -> None:
         x = 0.0
         for source in sources:
-            hand_id, model = source.load()
+            hand_id, model = source.load(options)
             scene = HandScene(self.server, hand_id, model, x)
             scene.set_visible(False)  # until its HAL is alive
             # The next hand stands one hand width further, plus a gap.
@@ -445,7 +446,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise ZeeError("each --hand needs its own id")
     # Signals are caught before the slow start (web server, models): a Ctrl-C then stops right after it.
     with bus.stop_on_signals() as stop, open_session_from_args(args) as session:
-        viewer = Viewer(session, sources, args.host, args.http_port, bus.KeySpace.from_env())
+        viewer = Viewer(session, sources, args.host, args.http_port, bus.KeySpace.from_env(),
+                        HandOptions.from_args(args))
         try:
             if not stop.is_set():
                 print(f"zee view: open {viewer.url} (Ctrl-C stops)", file=sys.stderr, flush=True)
@@ -468,6 +470,7 @@ def add_commands(subparsers: Any) -> None:
                    "(repeatable)")
     p.add_argument("--host", default="127.0.0.1", help="address the page is served on (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
+    HandOptions.add_arguments(p)
     add_session_arguments(p)
     p.set_defaults(run=cmd_view)
 
