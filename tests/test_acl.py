@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import re
 import subprocess
 import sys
@@ -27,12 +28,13 @@ import zenoh
 from schemas.custom import Defined, DefinitionRequest, Described, DescribeRequest
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint
 from services.hal_dummy.service import DummyHal
-from zee import bus, credentials, fleet
+from zee import access, bus, credentials, fleet
 from zee.client import HandClient
 from zee.hal import HalRunner, Reference
 from zee.hands import bundled
 from zee.model import HandModel
 from zee.router import RouterProcess, client_env
+from zee.stack import Stack
 
 pytestmark = pytest.mark.timeout(90)
 
@@ -345,3 +347,138 @@ def test_puts_outside_the_key_space_are_denied_to_every_role(deployment: Deploym
     assert not junk, sorted(set(junk))
     for user in ("operator", "commander", "extractor", "hal-left"):
         assert deployment.denied(user, "Put (ingress)", "zee/junk/x"), user
+
+
+# ------------------------------------------------------------------------------ the embedded mesh's roles
+
+def test_the_shipped_config_holds_the_roles_of_zee_access() -> None:
+    # One definition of the roles: what the hardened router enforces is what `zee up` enforces.
+    def normalised(block: dict[str, object]) -> object:
+        return json.loads(zenoh.Config.from_json5(json.dumps({"access_control": block})).get_json("access_control"))
+
+    shipped = json.loads(zenoh.Config.from_file(str(ACL)).get_json("access_control"))
+    assert shipped == normalised(access.access_control([HAND, "right"]))
+
+
+GHOST = "ghost"  # a hand the stack was told about (it has a hal-ghost user) but that nothing serves
+NOBODY = "nobody"  # a hand the stack was not told about
+# What each probe does (kind, key); the raw process does all of them, tagging each with its user.
+PROBES = {
+    "put state": ("put", f"zee/{GHOST}/state"),
+    "put another hand's state": ("put", f"zee/{NOBODY}/state"),
+    "put set-point": ("put", f"zee/{GHOST}/setpoint"),
+    "put catalog": ("put", f"zee/{GHOST}/catalog"),
+    "put goal result": ("put", f"zee/{GHOST}/goal/g1/result"),
+    "put junk": ("put", "zee/junk/x"),
+    "serve grasp": ("serve", f"zee/{GHOST}/rpc/grasp"),
+    "serve define": ("serve", f"zee/{GHOST}/rpc/define"),
+    "serve hal info": ("serve", f"zee/{GHOST}/hal/info"),
+    "serve recorder": ("serve", "zee/@recorder/status"),
+    "alive hal": ("token", f"zee/{GHOST}/alive/hal"),
+    "alive commander": ("token", f"zee/{GHOST}/alive/commander"),
+    "alive extractor": ("token", f"zee/{GHOST}/alive/extractor"),
+}
+# The roles, as the issue states them: each may do its own operations and none of another's.
+ALLOWED = {
+    access.OPERATOR: set(),
+    access.COMMANDER: {"put set-point", "put goal result", "serve grasp", "alive commander"},
+    access.EXTRACTOR: {"put catalog", "serve define", "alive extractor"},
+    access.RECORDER: {"serve recorder"},
+    access.hal_user(GHOST): {"put state", "serve hal info", "alive hal"},
+    access.HAL: {"put state", "put another hand's state", "serve hal info", "alive hal"},
+    access.OWNER: set(PROBES),
+}
+# Plain zenoh and json, as any program holding one role's credentials would be: it does every probe, says
+# "ready", and holds its queryables and tokens until its stdin closes.
+RAW_ROLE = """
+import json, os, sys, time, zenoh
+user, probes = os.environ["ROLE_USER"], json.loads(os.environ["PROBES"])
+conf = {"mode": "client", "connect": {"endpoints": [os.environ["ENDPOINT"]]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": user, "password": os.environ["ROLE_PASSWORD"]}}}}
+with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as s:
+    held = []
+    for kind, key in probes.values():
+        if kind == "serve":
+            held.append(s.declare_queryable(key, lambda q: q.reply(q.key_expr, user)))
+        elif kind == "token":
+            held.append(s.liveliness().declare_token(key))
+    time.sleep(0.5)
+    for _ in range(3):
+        for kind, key in probes.values():
+            if kind == "put":
+                s.put(key, user)
+        time.sleep(0.1)
+    print("ready", flush=True)
+    sys.stdin.read()
+    for h in held:
+        h.undeclare()
+"""
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """`zee up`'s stack: its seed a router holding each session to its role."""
+    with Stack(bus.free_port(), log_dir=tmp_path_factory.mktemp("embedded"), hands=[HAND, GHOST]) as stack:
+        stack.extractor(SOURCE)
+        stack.commander()
+        stack.hal_dummy(SOURCE)
+        stack.wait_ready(HAND, 60)
+        yield stack
+
+
+def probe(stack: Stack, user: str) -> set[str]:
+    """The probes a raw zenoh process holding ``user``'s credentials got through the seed."""
+    assert stack.session is not None
+    session = stack.session  # the seed's own session: it sees what the router let in
+    puts: set[str] = set()
+    subs = [session.declare_subscriber(key, lambda s: s.payload.to_string() == user and puts.add(str(s.key_expr)))
+            for kind, key in PROBES.values() if kind == "put"]
+    env = {**os.environ, "ROLE_USER": user, "ROLE_PASSWORD": credentials.installation(user=user).password,
+           "ENDPOINT": bus.loopback(stack.port), "PROBES": json.dumps(PROBES)}
+    raw = subprocess.Popen([sys.executable, "-c", RAW_ROLE], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           text=True)
+    try:
+        assert raw.stdout is not None and raw.stdout.readline().strip() == "ready", f"{user}: {raw.wait(10)}"
+        time.sleep(0.3)
+        done = set()
+        for name, (kind, key) in PROBES.items():
+            if kind == "put":
+                got = key in puts
+            elif kind == "serve":
+                got = any(r.ok is not None and r.ok.payload.to_string() == user
+                          for r in session.get(key, timeout=1.0, target=zenoh.QueryTarget.ALL))
+            else:
+                got = any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0))
+            if got:
+                done.add(name)
+        return done
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        assert raw.stdin is not None
+        raw.stdin.close()
+        raw.wait(10)
+
+
+@pytest.mark.parametrize("user", list(ALLOWED))
+def test_in_the_embedded_mesh_a_role_can_do_its_own_operations_only(embedded: Stack, user: str) -> None:
+    assert probe(embedded, user) == ALLOWED[user]
+
+
+def test_the_embedded_mesh_runs_under_its_roles(embedded: Stack) -> None:
+    # Every service of the stack presents its own role's user, and the stack works: an operator (what the
+    # client commands present) sends a goal that moves the hand; a define goes through the extractor.
+    assert {name: service.user for name, service in embedded.services.items()} == {
+        "extractor": access.EXTRACTOR, "commander": access.COMMANDER, f"hal_dummy:{HAND}": access.hal_user(HAND)}
+    assert embedded.hal_user(f"{NOBODY}=a.urdf") == access.HAL  # a hand the seed was not told about
+    conf = credentials.secure(bus.client_config([bus.loopback(embedded.port)]),
+                              credentials.installation(user=access.OPERATOR))
+    with bus.open_session(conf) as operator, HandClient(operator, HAND) as client:
+        result = client.grasp(GraspGoal("trig", ["index"], closure=80.0), timeout=30)
+        assert result is not None and result.status == GoalStatus.SUCCEEDED, result
+        assert result.positions["index_mcp"] > 0.1
+        client.grasp(GraspGoal("trig", ["index"], closure=0.0), timeout=30)
+        keys = bus.KeySpace().hand(HAND)
+        described = bus.call(operator, keys.rpc("describe"), DescribeRequest("trig"), Described, timeout=10)
+        assert described.actions

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from zee import bus, credentials
+from zee import access, bus, credentials
 from zee.router import RouterProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,7 +54,26 @@ def test_client_config_opens_as_it_is(tmp_path: Path) -> None:
     assert mode(path) == 0o600
     conf = zenoh.Config.from_file(str(path))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
-    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == credentials.installation(env).user
+    # As the operator role: an outside program may send goals and read, not publish.
+    operator = credentials.installation(env, access.OPERATOR)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == operator.user == "operator"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == operator.password
+
+
+def test_every_role_has_its_own_password_and_users_are_added_without_changing_others(tmp_path: Path) -> None:
+    env = {credentials.ENV_CONFIG_DIR: str(tmp_path)}
+    (tmp_path / credentials.CREDENTIALS_FILE).write_text("zee:old-password\n")  # an older installation's file
+    assert credentials.installation(env).password == "old-password"  # the owner, kept
+    roles = {user: credentials.installation(env, user).password for user in access.ROLES}
+    assert len(set(roles.values())) == len(roles)
+    credentials.ensure_users(["hal-left"], env)
+    assert credentials.installation({**env, credentials.ENV_USER: "hal-left"}).user == "hal-left"
+    assert {user: credentials.installation(env, user).password for user in access.ROLES} == roles
+    assert mode(tmp_path / credentials.CREDENTIALS_FILE) == 0o600
+    with pytest.raises(ValueError, match="no password for user 'hal-right'"):
+        credentials.installation(env, "hal-right")  # only `zee up` makes a hand's HAL user
+    with pytest.raises(ValueError, match="invalid user name"):
+        credentials.ensure_users(["a:b"], env)
 
 
 def test_the_embedded_mesh_needs_the_credentials(port: int, zee_config_dir: Path) -> None:

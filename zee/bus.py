@@ -20,6 +20,7 @@ Environment variables (read by :func:`session_config` and :func:`open_session`):
 ``ZEE_PREFIX``        deployment prefix prepended to the key space (see :meth:`KeySpace.from_env`)
 ``ZEE_AUTH``          ``1``: with the variables above, still authenticate as the embedded mesh does
                       (set by :class:`zee.stack.Stack` for its services; without any of them it always does)
+``ZEE_USER``          the user (role, :mod:`zee.access`) an authenticating session presents; default ``zee``
 """
 
 from __future__ import annotations

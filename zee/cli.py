@@ -210,8 +210,8 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
-def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
-    hand, source, options = _hand_source(args)
+def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
+    hand, source, options = hand_source
     if args.sim == "mujoco":
         _check_scene(source, args.scene, options)  # a bad scene file starts nothing
     if args.record:
@@ -245,9 +245,9 @@ def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
     return hand
 
 
-def _stack(args: argparse.Namespace, stop: threading.Event | None) -> Stack:
+def _stack(args: argparse.Namespace, stop: threading.Event | None, hand: str) -> Stack:
     return Stack(embedded_port(args), log_dir=None if args.verbose else default_log_dir(), stop_event=stop,
-                 listen=list(args.listen or []), connect=list(args.connect or []))
+                 listen=list(args.listen or []), connect=list(args.connect or []), hands=[hand])
 
 
 def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
@@ -274,8 +274,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     # Signals are caught from the start: a Ctrl-C at any moment stops what has started, and only that.
     with bus.stop_on_signals() as stop:
         try:
-            with _stack(args, stop) as stack:
-                hand = _start_stack(stack, args)
+            source = _hand_source(args)
+            with _stack(args, stop, source[0]) as stack:
+                hand = _start_stack(stack, args, source)
                 stderr.print(f"up: hand [bold]{hand}[/] is ready. Try:  zee grasp {hand} trig --elements <finger> "
                              "--closure 60   (Ctrl-C stops everything)")
                 died = stack.supervise()
@@ -345,10 +346,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.record and args.record.endswith(".mcap"):
         Path(args.record).unlink(missing_ok=True)
     try:
-        with _stack(args, None) as stack:
+        source = _hand_source(args)
+        with _stack(args, None, source[0]) as stack:
             with bus.stop_on_signals() as stop:  # start-up: a Ctrl-C stops what has started
                 stack.stop_event = stop
-                hand = _start_stack(stack, args)
+                hand = _start_stack(stack, args, source)
             stack.stop_event = None
             assert stack.session is not None
             with HandClient(stack.session, hand) as client:

@@ -153,7 +153,7 @@ def open_client_session(args: argparse.Namespace) -> Iterator[zenoh.Session]:
     """The session of a command that only asks (grasp, define, describe, actions, health): without session
     options or ``ZEE_*`` variables, a Zenoh *client* of the embedded mesh's seed, which routes for it, so
     that it reaches every service at once instead of waiting to be linked to each peer of the mesh."""
-    from zee import credentials
+    from zee import access, credentials
     from zee.discovery import Unreachable
 
     with ExitStack() as stack:
@@ -162,7 +162,9 @@ def open_client_session(args: argparse.Namespace) -> Iterator[zenoh.Session]:
                 session = stack.enter_context(open_session_from_args(args))
             else:
                 seed = bus.loopback(embedded_port(args))
-                session = stack.enter_context(bus.open_session(credentials.secure(bus.client_config([seed]))))
+                # It only asks: the operator role (send goals, query, read), unless $ZEE_USER names another.
+                creds = credentials.installation(user=os.environ.get(credentials.ENV_USER) or access.OPERATOR)
+                session = stack.enter_context(bus.open_session(credentials.secure(bus.client_config([seed]), creds)))
         except zenoh.ZError:  # a client session cannot open without the peer or router it connects to
             raise Unreachable(f"nothing answers on the {endpoint_text(args)} — is `zee up` running? "
                               "(--port N or --connect ENDPOINT for another)") from None

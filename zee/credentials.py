@@ -1,10 +1,14 @@
 """Per-installation credentials: the embedded mesh only lets in processes that can read them.
 
-On first use a random password is generated into ``<config dir>/credentials.txt`` (mode 0600, in a
-0700 directory), one ``user:password`` line: the format of Zenoh's ``transport.auth.usrpwd``
-dictionary file, so the same file is what every embedded peer presents and what it checks others
-against. The config dir is ``$ZEE_CONFIG_DIR``, else ``$XDG_CONFIG_HOME/zee``, else ``~/.config/zee``.
-Another local user cannot read the file, so their processes cannot join.
+On first use a random password per user is generated into ``<config dir>/credentials.txt`` (mode
+0600, in a 0700 directory), one ``user:password`` line each: the format of Zenoh's
+``transport.auth.usrpwd`` dictionary file, so the same file is what every embedded session presents and
+what the seed checks others against. The users are the roles of :mod:`zee.access` (``zee``, the
+owner, and ``operator``, ``commander``, ``extractor``, ``recorder``, ``hal``); `zee up` adds
+``hal-<hand>`` for its hands. A process presents ``$ZEE_USER`` (which `zee up` sets for each service it
+starts), else the owner; client commands present ``operator``. The config dir is ``$ZEE_CONFIG_DIR``,
+else ``$XDG_CONFIG_HOME/zee``, else ``~/.config/zee``. Another local user cannot read the file, so
+their processes cannot join.
 
 :func:`secure` adds the credentials to a session config (the hook of ``zee.bus.embedded_config``);
 :func:`write_client_config` writes ``zenoh-client.json5`` beside them, a Zenoh config an outside
@@ -19,25 +23,31 @@ port; ``zee up`` binds that port itself.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import logging
 import os
 import secrets
 import stat
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from zee import access
 
 __all__ = [
     "CLIENT_FILE",
     "CREDENTIALS_FILE",
     "ENV_CONFIG_DIR",
+    "ENV_USER",
     "Credentials",
     "acl_users",
     "build_parser",
     "config_dir",
+    "ensure_users",
     "installation",
     "secure",
     "write_client_config",
@@ -47,9 +57,9 @@ __all__ = [
 log = logging.getLogger("zee.credentials")
 
 ENV_CONFIG_DIR = "ZEE_CONFIG_DIR"
+ENV_USER = "ZEE_USER"  # the user (role) this process presents
 CREDENTIALS_FILE = "credentials.txt"
 CLIENT_FILE = "zenoh-client.json5"
-USER = "zee"
 
 
 def config_dir(env: Mapping[str, str] | None = None) -> Path:
@@ -95,25 +105,67 @@ def _write_private(path: Path, text: str, *, replace: bool) -> bool:
         tmp.unlink(missing_ok=True)
 
 
-def _read(path: Path) -> Credentials:
-    mode = stat.S_IMODE(path.stat().st_mode)
-    if mode & 0o077:
-        log.warning("%s is readable by others (mode %o): chmod 600 it", path, mode)
+def _passwords(path: Path) -> dict[str, str]:
+    """user -> password of a ``user:password`` file (the first line of a user wins, as for Zenoh)."""
+    passwords: dict[str, str] = {}
     for line in path.read_text().splitlines():
         user, sep, password = line.strip().partition(":")
         if sep and user and password:
-            return Credentials(user, password, path)
-    raise ValueError(f"{path}: no user:password line")
+            passwords.setdefault(user, password)
+    return passwords
 
 
-def installation(env: Mapping[str, str] | None = None) -> Credentials:
-    """This installation's credentials, generated on first use."""
+@contextlib.contextmanager
+def _locked(directory: Path) -> Iterator[None]:
+    """Serialise the read-modify-write of the credentials file between processes."""
+    fd = os.open(directory / ".credentials.lock", os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def ensure_users(users: Iterable[str], env: Mapping[str, str] | None = None) -> Path:
+    """Give every user of ``users`` (and every role of :mod:`zee.access`) a password in this
+    installation's credentials file, generating the missing ones; passwords that exist are kept."""
     path = config_dir(env) / CREDENTIALS_FILE
-    if not path.exists():
-        _private_dir(path.parent)
-        if _write_private(path, f"{USER}:{secrets.token_urlsafe(24)}\n", replace=False):
-            log.info("generated the embedded mesh's credentials in %s", path)
-    return _read(path)
+    wanted = list(dict.fromkeys([*access.ROLES, *users]))
+    for user in wanted:
+        if not user or ":" in user or any(c.isspace() for c in user):
+            raise ValueError(f"invalid user name {user!r}: no ':' or spaces")
+    if path.exists() and not set(wanted) - set(_passwords(path)):
+        return path  # the common case: nothing to write, no lock taken
+    _private_dir(path.parent)
+    with _locked(path.parent):
+        old = path.read_text() if path.exists() else ""
+        passwords = _passwords(path) if old else {}
+        new = [u for u in wanted if u not in passwords]
+        if new:
+            lines = old + ("" if not old or old.endswith("\n") else "\n")
+            lines += "".join(f"{u}:{secrets.token_urlsafe(24)}\n" for u in new)
+            _write_private(path, lines, replace=True)
+            log.info("generated the embedded mesh's credentials for %s in %s", ", ".join(new), path)
+    return path
+
+
+def installation(env: Mapping[str, str] | None = None, user: str | None = None) -> Credentials:
+    """This installation's credentials for ``user`` (default ``$ZEE_USER``, else the owner), generated
+    on first use."""
+    env = os.environ if env is None else env
+    user = user or env.get(ENV_USER) or access.OWNER
+    path = config_dir(env) / CREDENTIALS_FILE
+    passwords = _passwords(path) if path.exists() else {}
+    if user not in passwords:
+        ensure_users([user] if user in access.ROLES else [], env)
+        passwords = _passwords(path)
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o077:
+        log.warning("%s is readable by others (mode %o): chmod 600 it", path, mode)
+    if user not in passwords:
+        raise ValueError(f"{path} has no password for user {user!r} (${ENV_USER}); `zee up` generates the users "
+                         "of its hands")
+    return Credentials(user, passwords[user], path)
 
 
 def secure(config: dict[str, Any], credentials: Credentials | None = None, *, dictionary: bool = True
@@ -139,8 +191,9 @@ def _client_config(port: int, creds: Credentials) -> dict[str, Any]:
 
 
 def write_client_config(port: int, env: Mapping[str, str] | None = None) -> Path:
-    """Write ``<config dir>/zenoh-client.json5`` (0600): the embedded mesh on ``port`` for any Zenoh program."""
-    creds = installation(env)
+    """Write ``<config dir>/zenoh-client.json5`` (0600): the embedded mesh on ``port`` for any Zenoh program,
+    as the ``operator`` role (send goals, query, read everything; no puts)."""
+    creds = installation(env, access.OPERATOR)
     path = creds.dictionary.with_name(CLIENT_FILE)
     header = "// The zee embedded mesh (written by zee): open it with zenoh.Config.from_file(this file).\n"
     _write_private(path, header + json.dumps(_client_config(port, creds), indent=2) + "\n", replace=True)

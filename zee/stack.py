@@ -1,8 +1,10 @@
 """The embedded deployment: extractor, commander and HALs as separate processes on a loopback mesh.
 
-This process opens the seed session on `port`; each service is started with `ZEE_CONNECT` pointing at it and
-listens on a free port of its own, and gossip turns the star into a mesh. Used by `zee up`, `zee demo`,
-the integration tests and the benchmarks, so all of them run the stack the same way.
+This process opens the seed session on `port`, a Zenoh router that authenticates every session and enforces
+the access-control roles of :mod:`zee.access`; each service is started as a Zenoh client of it
+(`ZEE_CONNECT`, `ZEE_MODE=client`) presenting the user of its role (`ZEE_USER`): the extractor may not publish
+set-points, a HAL may publish only its own hand's state, and so on. Used by `zee up`, `zee demo`, the
+integration tests and the benchmarks, so all of them run the stack the same way.
 
 Each service runs in a process group of its own (a terminal's Ctrl-C reaches this process only, which then
 stops them in order) and dies with this process (:mod:`zee.lifecycle`), even after a `kill -9` of it.
@@ -24,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from schemas.messages import HandState
-from zee import bus
+from zee import access, bus, credentials
 from zee.lifecycle import ENV_PARENT_FD
 
 STOP_GRACE_S = 1.5  # a service that did not stop this long after SIGTERM is killed
@@ -51,6 +53,7 @@ class Service:
     name: str
     module: str
     args: list[str]
+    user: str = access.OWNER  # the user (role) it presents to the seed
     process: subprocess.Popen[bytes] | None = None
     stopped: bool = False  # stopped on purpose: its exit is not a failure
 
@@ -67,11 +70,20 @@ class Stack:
     stop_event: threading.Event | None = None  # set (by a signal): waits end with KeyboardInterrupt
     listen: list[str] = field(default_factory=list)  # more endpoints for the seed (--listen of `zee up`)
     connect: list[str] = field(default_factory=list)  # routers or peers the seed joins (--connect)
+    # Hands whose HALs get a user of their own (hal-<hand>: only that hand's keys); others present `hal`.
+    hands: list[str] = field(default_factory=list)
     _exit: ExitStack = field(default_factory=ExitStack)
     _parent_pipe: tuple[int, int] | None = None
 
     def __enter__(self) -> Stack:
+        credentials.ensure_users([access.hal_user(h) for h in self.hands])  # before the seed reads the file
         config = bus.embedded_config(self.port, seed=True, listen=self.listen, connect=self.connect)
+        # A router, so that it can hold each session to its role: zenoh 1.10's user/password check is done
+        # by the side that accepts a connection, so only the seed knows who its clients are.
+        config["mode"] = "router"
+        root = bus.KeySpace.from_env({**os.environ, **self.env}).base
+        config["access_control"] = access.access_control(self.hands, root=root, owner=access.OWNER,
+                                                         any_hal=access.HAL)
         self.session = self._exit.enter_context(bus.open_session(config))
         self._parent_pipe = os.pipe()  # children hold the read end: EOF tells them this process died
         return self
@@ -86,22 +98,29 @@ class Stack:
                 self._parent_pipe = None
             self._exit.close()
 
-    def child_env(self) -> dict[str, str]:
+    def child_env(self, user: str = access.OWNER) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if k not in ("ZEE_LISTEN", "ZEE_ZENOH_CONFIG", "ZEE_MODE")}
-        # The seed requires this installation's credentials: the services present them (ZEE_AUTH). They join
-        # as Zenoh clients of the seed, which routes for them and outlives them: with user/password
-        # authentication, zenoh 1.10 peers that gossip their way to a full mesh miss a peer-to-peer link in
-        # about one start in ten (measured: 4 of 25 five-peer meshes lost deliveries; 0 of 25 as clients).
-        env.update(self.env, ZEE_CONNECT=bus.loopback(self.port), ZEE_MODE="client", ZEE_AUTH="1",
-                   PYTHONUNBUFFERED="1")
+        # The seed requires this installation's credentials: the services present them (ZEE_AUTH), each as
+        # the user of its role. They join as Zenoh clients of the seed, which routes for them and outlives
+        # them: with user/password authentication, zenoh 1.10 peers that gossip their way to a full mesh
+        # miss a peer-to-peer link in about one start in ten (measured: 4 of 25 five-peer meshes lost
+        # deliveries; 0 of 25 as clients).
+        env.update({credentials.ENV_USER: user}, **self.env)
+        env.update(ZEE_CONNECT=bus.loopback(self.port), ZEE_MODE="client", ZEE_AUTH="1", PYTHONUNBUFFERED="1")
         return env
 
-    def add(self, name: str, module: str, args: Sequence[str] = ()) -> Service:
-        """Start `python -m module args` as service `name` (replacing a stopped one of that name)."""
+    def hal_user(self, hand: str) -> str:
+        """The user the HAL of ``hand`` (an id, or ``HAND=URDF,SRDF``) presents."""
+        hand = hand.partition("=")[0]
+        return access.hal_user(hand) if hand in self.hands else access.HAL
+
+    def add(self, name: str, module: str, args: Sequence[str] = (), user: str = access.OWNER) -> Service:
+        """Start `python -m module args` as service `name` (replacing a stopped one of that name), presenting
+        ``user`` to the seed (its role)."""
         self._check_stop()  # nothing new starts once a stop was asked for
-        service = Service(name, module, list(args))
+        service = Service(name, module, list(args), user)
         command = [sys.executable, "-m", "zee.lifecycle", module, *service.args]
-        env = self.child_env()
+        env = self.child_env(user)
         pass_fds: tuple[int, ...] = ()
         if self._parent_pipe is not None:
             env[ENV_PARENT_FD] = str(self._parent_pipe[0])
@@ -121,22 +140,25 @@ class Stack:
                   options: Sequence[str] = ()) -> Service:
         """`options`: more arguments for the service (e.g. the hand-input options)."""
         options = [*(["--catalogs", str(catalogs)] if catalogs else []), *options]
-        return self.add(name, "services.extractor.service", [*hands, *options])
+        return self.add(name, "services.extractor.service", [*hands, *options], access.EXTRACTOR)
 
     def commander(self, name: str = "commander", *, rt_priority: int = 0) -> Service:
-        return self.add(name, "services.commander.service", ["--rt-priority", str(rt_priority)] if rt_priority else [])
+        return self.add(name, "services.commander.service", ["--rt-priority", str(rt_priority)] if rt_priority else [],
+                        access.COMMANDER)
 
     def hal_dummy(self, hand: str, *, obstacle: str | None = None, rate: float | None = None,
                   name: str | None = None, options: Sequence[str] = ()) -> Service:
         args = [hand, *(["--object", obstacle] if obstacle else []), *(["--rate", str(rate)] if rate else []),
                 *options]
-        return self.add(name or f"hal_dummy:{hand.partition('=')[0]}", "services.hal_dummy.service", args)
+        return self.add(name or f"hal_dummy:{hand.partition('=')[0]}", "services.hal_dummy.service", args,
+                        self.hal_user(hand))
 
     def hal_mujoco(self, hand: str, *, scene: str | None = None, speed: float | None = None,
                    rate: float | None = None, name: str | None = None, options: Sequence[str] = ()) -> Service:
         args = [hand, *(["--scene", scene] if scene else []), *(["--speed", str(speed)] if speed else []),
                 *(["--rate", str(rate)] if rate else []), *options]
-        return self.add(name or f"hal_mujoco:{hand.partition('=')[0]}", "services.hal_mujoco.service", args)
+        return self.add(name or f"hal_mujoco:{hand.partition('=')[0]}", "services.hal_mujoco.service", args,
+                        self.hal_user(hand))
 
     def robotiq_emulator(self, *, rtu: Path | None = None, tcp: str | None = None, model: str = "2f85",
                          object_width: float | None = None, name: str = "robotiq-emulator") -> Service:
@@ -149,11 +171,12 @@ class Stack:
                     name: str | None = None, extra: Sequence[str] = ()) -> Service:
         """hal_robotiq for ``hand`` (HAND=URDF,SRDF) on a serial device ``port`` or a Modbus TCP endpoint."""
         args = [hand, *(["--port", str(port)] if port else ["--tcp", str(tcp)]), "--model", model, *extra]
-        return self.add(name or f"hal_robotiq:{hand.partition('=')[0]}", "services.hal_robotiq.service", args)
+        return self.add(name or f"hal_robotiq:{hand.partition('=')[0]}", "services.hal_robotiq.service", args,
+                        self.hal_user(hand))
 
     def recorder(self, output: Path, name: str = "recorder", timeout: float = 20.0) -> Service:
         """Record all traffic to `output` (a .mcap file or a directory); returns once it records."""
-        service = self.add(name, "zee.recorder", ["record", "-o", str(output)])
+        service = self.add(name, "zee.recorder", ["record", "-o", str(output)], access.RECORDER)
         assert self.session is not None
         deadline = time.monotonic() + timeout
         while not list(self.session.get(f"{bus.DEFAULT_ROOT}/@recorder/status", timeout=0.5)):

@@ -1,0 +1,125 @@
+"""Who may do what on the bus: the roles of zee's access control, as a Zenoh ``access_control`` block.
+
+One definition serves both deployments: ``deploy/router-acl.json5`` (a hardened router, tested to hold
+exactly :func:`access_control` for its hands) and the embedded mesh, whose seed `zee up` runs as a Zenoh
+router enforcing it on every session (:class:`zee.stack.Stack`). Each Zenoh user is one role:
+
+* ``commander``   put set-points, goal requests, feedback and results; serve grasp/cancel/list and results
+* ``extractor``   put and serve hand models and catalogs; serve define/undefine/describe
+* ``hal-<hand>``  put only ``<hand>/state``, serve only ``<hand>/hal/info`` and ``<hand>/sim/*``
+* ``operator``    query the RPCs (send goals) and the recorder's controls; no puts at all
+* ``recorder``    read everything, serve ``@recorder/*``
+
+Every role reads everything (subscribe, presence, models, catalogs, results). Puts are allowed on these
+keys only, so nobody fills the recorder's disk with made-up keys. The embedded mesh adds ``hal`` (a HAL of
+any hand, for hands its seed was not told about) and ``zee``, the installation's owner, allowed
+everything: standalone services and tools (``zee replay``, ``zee record``) present it.
+
+Rules match a key expression when the rule's expression includes it; ``**`` never matches a chunk
+starting with ``@``, so the ``@adv`` keys of latched publishers (zenoh-ext) and ``@recorder`` are listed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+__all__ = [
+    "COMMANDER",
+    "EXTRACTOR",
+    "HAL",
+    "OPERATOR",
+    "OWNER",
+    "RECORDER",
+    "ROLES",
+    "access_control",
+    "hal_user",
+]
+
+OWNER = "zee"
+OPERATOR = "operator"
+COMMANDER = "commander"
+EXTRACTOR = "extractor"
+RECORDER = "recorder"
+HAL = "hal"
+ROLES = (OWNER, OPERATOR, COMMANDER, EXTRACTOR, RECORDER, HAL)  # the users every installation has
+
+_ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
+                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def hal_user(hand: str) -> str:
+    """The user of the HAL of ``hand``; ``hal`` for a hand id that cannot be one (``:`` ends a user name)."""
+    return HAL if ":" in hand else f"hal-{hand}"
+
+
+def _rule(rule_id: str, messages: Sequence[str], keys: Sequence[str], flow: str = "ingress") -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": list(messages),
+            "key_exprs": list(keys)}
+
+
+def _hal_rules(name: str, base: str) -> list[dict[str, Any]]:
+    """The writes of the HAL of hand ``base`` (``zee/left``, or ``zee/*`` for any)."""
+    return [_rule(f"{name}-state", ["put"], [f"{base}/state"]),
+            _rule(f"{name}-info", ["declare_queryable"], [f"{base}/hal/info", f"{base}/sim/*"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [f"{base}/alive/hal"])]
+
+
+def access_control(hands: Sequence[str], *, root: str = "zee", owner: str | None = None,
+                   any_hal: str | None = None) -> dict[str, Any]:
+    """The ``access_control`` config: default deny, one subject per role, a HAL subject per hand.
+
+    ``root`` is the key space's base (``zee``, or ``<prefix>/zee``); ``owner`` names a user allowed
+    everything and ``any_hal`` one allowed to be the HAL of any hand (both: the embedded mesh).
+    """
+    r = root
+    everything = [f"{r}/**", f"{r}/**/@adv/**", f"{r}/@recorder/**"]
+    rules = [
+        # What the router sends to any session: sending is harmless, injecting is decided below.
+        _rule("observe", _ALL_MESSAGES, everything, "egress"),
+        # Subscribing, presence, fetching, and zenoh-ext's latched publishers' plumbing.
+        _rule("read", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "reply"],
+              everything),
+        _rule("read-queries", ["query"], [f"{r}/*/model", f"{r}/*/catalog", f"{r}/*/hal/info",
+                                          f"{r}/*/goal/*/result", f"{r}/**/@adv/**", f"{r}/@recorder/status"]),
+        _rule("adv-plumbing", ["liveliness_token"], [f"{r}/**/@adv/**"]),
+        _rule("operate", ["query"], [f"{r}/*/rpc/**", f"{r}/*/sim/*", f"{r}/@recorder/**"]),
+        _rule("command", ["put"], [f"{r}/*/setpoint", f"{r}/*/goal/*/request", f"{r}/*/goal/*/feedback",
+                                   f"{r}/*/goal/*/result"]),
+        _rule("command-serve", ["declare_queryable"], [f"{r}/*/rpc/grasp", f"{r}/*/rpc/cancel", f"{r}/*/rpc/list",
+                                                       f"{r}/*/goal/*/result"]),
+        _rule("command-alive", ["liveliness_token"], [f"{r}/*/alive/commander"]),
+        _rule("extract", ["put", "declare_queryable"], [f"{r}/*/model", f"{r}/*/catalog", f"{r}/*/model/@adv/**",
+                                                        f"{r}/*/catalog/@adv/**"]),
+        _rule("extract-serve", ["declare_queryable"], [f"{r}/*/rpc/define", f"{r}/*/rpc/undefine",
+                                                       f"{r}/*/rpc/describe"]),
+        _rule("extract-alive", ["liveliness_token"], [f"{r}/*/alive/extractor"]),
+        _rule("record-serve", ["declare_queryable"], [f"{r}/@recorder/**"]),
+    ]
+    shared = ["observe", "read", "read-queries", "adv-plumbing"]
+    roles: list[tuple[str, list[str]]] = [
+        (COMMANDER, [*shared, "command", "command-serve", "command-alive"]),
+        (EXTRACTOR, [*shared, "extract", "extract-serve", "extract-alive"]),
+        (RECORDER, [*shared, "record-serve"]),
+        (OPERATOR, [*shared, "operate"]),
+    ]
+    # The hand id is part of every key, so no HAL can pose as another hand.
+    for hand in dict.fromkeys(h for h in hands if hal_user(h) != HAL):
+        user = hal_user(hand)
+        rules += _hal_rules(user, f"{r}/{hand}")
+        roles.append((user, [*shared, f"{user}-state", f"{user}-info", f"{user}-alive"]))
+    if any_hal is not None:
+        rules += _hal_rules(any_hal, f"{r}/*")
+        roles.append((any_hal, [*shared, f"{any_hal}-state", f"{any_hal}-info", f"{any_hal}-alive"]))
+    if owner is not None:
+        anything = ["**", "**/@adv/**", "**/@recorder/**"]  # also outside the key space: replays, tools
+        rules += [_rule("own", _ALL_MESSAGES, anything), _rule("own-observe", _ALL_MESSAGES, anything, "egress")]
+        roles.append((owner, ["own", "own-observe"]))
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        # A session matches the first subject its user is listed in: each user is in one subject.
+        "subjects": [{"id": user, "usernames": [user]} for user, _ in roles],
+        "policies": [{"id": user, "subjects": [user], "rules": names} for user, names in roles],
+    }
