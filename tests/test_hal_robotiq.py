@@ -372,6 +372,47 @@ def test_service_arguments() -> None:
         assert run.returncode == 2, (args, run.stderr[-400:])
 
 
+def test_port_is_the_serial_device_or_the_seed_port() -> None:
+    # `--port DEVICE` (the gripper's link) and `--port N` (every service's seed port) both work, together too.
+    from services.hal_robotiq.service import parse_args
+
+    args = parse_args(["--port", "/dev/ttyUSB0"])
+    assert (args.device, args.port) == ("/dev/ttyUSB0", None)
+    args = parse_args(["--port", "/dev/ttyUSB0", "--port", "7500"])
+    assert (args.device, args.port) == ("/dev/ttyUSB0", 7500)
+    args = parse_args(["--port", "7501", "--device", "ttyS1"])
+    assert (args.device, args.port) == ("ttyS1", 7501)
+    args = parse_args(["--tcp", "localhost:502", "--port", "7502"])
+    assert (args.device, args.port, args.tcp) == (None, 7502, ("localhost", 502))
+    for bad in (["--port", "7500"], ["--port", "/dev/x", "--tcp", "localhost:502"],
+                ["--port", "70000", "--device", "x"]):
+        with pytest.raises(SystemExit) as exit_:
+            parse_args(bad)
+        assert exit_.value.code == 2, bad
+
+
+def test_a_standalone_hal_joins_the_seed_named_by_port_on_the_device_named_by_port(tmp_path: Path) -> None:
+    description, model = source("2f140")
+    tty = tmp_path / "tty"
+    emulator = EmulatorProcess(tmp_path, "2f140", tty, None, None, 0.3)
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("ZEE_CONNECT", "ZEE_MODE", "ZEE_LISTEN"))}
+    try:
+        with Stack(bus.free_port(), log_dir=tmp_path / "logs") as stack, \
+                open(tmp_path / "hal.log", "ab") as log:
+            hal = subprocess.Popen([sys.executable, "-m", "services.hal_robotiq.service", description,
+                                    "--port", str(tty), "--port", str(stack.port),
+                                    "--timeout", "0.2", "--lost-after", "0.5"],
+                                   cwd=ROOT, env=env, stdout=log, stderr=log)
+            try:
+                stack.wait_ready(model.name, timeout=60, services=("hal",))
+                stack.wait_controllable(model.name, timeout=60)  # states from the emulated gripper
+            finally:
+                hal.terminate()
+                hal.wait(10)
+    finally:
+        emulator.stop()
+
+
 @pytest.mark.parametrize("link", ["rtu", "tcp"])
 def test_a_silent_gripper_is_link_lost_within_100_ms(tmp_path: Path, link: str) -> None:
     """Default timeouts, no Zenoh: from the moment the emulator stops answering to the fatal fault in sense()."""

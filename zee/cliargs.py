@@ -87,27 +87,50 @@ def console(stderr: bool = False) -> Console:
     return Console(stderr=stderr, highlight=False, width=None if stream.isatty() else 100_000)
 
 
-def add_session_arguments(p: argparse.ArgumentParser, *, prefix: bool = False) -> None:
+class _PortOrDevice(argparse.Action):
+    """``--port`` of a service whose own ``--port`` names a serial device (hal_robotiq): a number is the
+    seed's port, anything else the device, stored in ``self.const`` (the device option's dest)."""
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: object,
+                 option_string: str | None = None) -> None:
+        text = str(values)
+        if text.isdigit():
+            try:
+                setattr(namespace, self.dest, integer_between(1, 65535, "a TCP port")(text))
+            except argparse.ArgumentTypeError as e:
+                raise argparse.ArgumentError(self, str(e)) from None
+        else:
+            setattr(namespace, self.const, text)
+
+
+def add_session_arguments(p: argparse.ArgumentParser, *, prefix: bool = False, device: str | None = None) -> None:
     """The session options every command and service takes, each the same as its environment variable:
     ``--connect`` (ZEE_CONNECT), ``--listen`` (ZEE_LISTEN), ``--mode`` (ZEE_MODE), and ``--port``, the
-    loopback port of the embedded mesh's seed (default 7447)."""
+    loopback port of the embedded mesh's seed (default 7447). With ``device`` (the dest of the service's
+    own device option), ``--port`` also takes a device: a number is the seed's port, a path the device."""
     g = p.add_argument_group(f"Zenoh session ({ENV_HELP} on port {bus.DEFAULT_PORT})")
     g.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="endpoint to connect to, e.g. tcp/10.0.0.2:7447 (repeatable; as ZEE_CONNECT)")
     g.add_argument("--listen", action="append", metavar="ENDPOINT",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7448 (repeatable; as ZEE_LISTEN)")
     g.add_argument("--mode", choices=("peer", "client"), help="session mode (as ZEE_MODE; default peer)")
-    g.add_argument("--port", type=integer_between(1, 65535, "a TCP port"), metavar="N",
-                   help=f"loopback port of the embedded mesh's seed (default {bus.DEFAULT_PORT})")
+    if device is None:
+        g.add_argument("--port", type=integer_between(1, 65535, "a TCP port"), metavar="N",
+                       help=f"loopback port of the embedded mesh's seed (default {bus.DEFAULT_PORT})")
+    else:
+        g.add_argument("--port", action=_PortOrDevice, const=device, metavar="N|DEVICE",
+                       help=f"a number: the loopback port of the embedded mesh's seed (default {bus.DEFAULT_PORT}); "
+                       "a device path (e.g. /dev/ttyUSB0): the serial device, as --device. Give --port twice for "
+                       "both, e.g. --port /dev/ttyUSB0 --port 7500")
     if prefix:
         g.add_argument("--prefix", default=None, metavar="PREFIX",
                        help="deployment key prefix (default $ZEE_PREFIX, none)")
 
 
-def add_service_arguments(p: argparse.ArgumentParser, *, standby: bool = True) -> None:
+def add_service_arguments(p: argparse.ArgumentParser, *, standby: bool = True, device: str | None = None) -> None:
     """What every service takes: the session options, and ``--standby`` (for a role a hand has once:
-    wait for the one alive to stop instead of refusing to start)."""
-    add_session_arguments(p)
+    wait for the one alive to stop instead of refusing to start). ``device``: see :func:`add_session_arguments`."""
+    add_session_arguments(p, device=device)
     if standby:
         p.add_argument("--standby", action="store_true",
                        help="if the hand already has this service alive, wait until it stops and take over "

@@ -2,9 +2,12 @@
 
     zee hal-robotiq --port /dev/ttyUSB0                        # RS-485 adapter, 115200 8N1, slave 9
     zee hal-robotiq --tcp 192.168.1.11:502 --model 2f140 robotiq_2f_140=URDF,SRDF
+    zee hal-robotiq --port /dev/ttyUSB0 --port 7500            # and the embedded mesh's seed on port 7500
 
 Publishes ``zee/<hand>/state``, follows ``zee/<hand>/setpoint``, declares ``zee/<hand>/alive/hal``. The
-Zenoh session comes from the environment (``ZEE_CONNECT``, ``ZEE_LISTEN``, ``ZEE_MODE``, ``ZEE_ZENOH_CONFIG``).
+Zenoh session comes from the session options every service takes (``--connect``, ``--listen``, ``--mode``,
+``--port N``) or the environment (``ZEE_CONNECT``, ``ZEE_LISTEN``, ``ZEE_MODE``, ``ZEE_ZENOH_CONFIG``).
+``--port`` is both the serial device (a path) and the seed's port (a number), or ``--device`` for the first.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from zee import bus
-from zee.cliargs import positive
+from zee.cliargs import add_service_arguments, embedded_port, positive, session_config_from_args
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
 from zee.handinput import HandOptions
@@ -47,12 +50,12 @@ def default_source(model: str) -> str:
 
 def build_arg_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zee hal-robotiq", description="HAL of a Robotiq 2F-85 / 2F-140 gripper over "
-                                "Modbus RTU (--port) or Modbus TCP (--tcp).")
+                                "Modbus RTU (--port DEVICE or --device DEVICE) or Modbus TCP (--tcp).")
     p.add_argument("hand", nargs="?", metavar="HAND", help="HAND=URDF[,SRDF] (default: the corpus description of "
                    "--model)")
     HandOptions.add_arguments(p)
-    where = p.add_mutually_exclusive_group(required=True)
-    where.add_argument("--port", metavar="DEVICE", help="serial device of the RS-485 adapter")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--device", metavar="DEVICE", help="serial device of the RS-485 adapter (also --port DEVICE)")
     where.add_argument("--tcp", metavar="HOST:PORT", type=_tcp_address, help="Modbus TCP endpoint")
     p.add_argument("--model", choices=sorted(MODELS), default="2f85")
     p.add_argument("--slave-id", type=int, default=SLAVE_ID)
@@ -64,19 +67,29 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--reactivate", action="store_true", help="activate again after a major gripper fault")
     p.add_argument("--stats", action="store_true", help="print loop statistics as one JSON line on exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_service_arguments(p, device="device")
     return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = build_arg_parser()
+    args = parser.parse_args(argv)
+    if (args.device is None) == (args.tcp is None):  # --port DEVICE bypasses the group: check here
+        parser.error("give the gripper's link: a serial device (--port DEVICE or --device DEVICE) or --tcp "
+                     "HOST:PORT, not both")
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     from services.extractor.service import HandSource
 
-    args = build_arg_parser().parse_args(argv)
+    args = parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s hal_robotiq %(levelname)s %(message)s")
     try:
         # The 2F-85's description has no SRDF: the hand model infers its two fingers.
         hand_id, model = HandSource.parse(args.hand or default_source(args.model)).load(HandOptions.from_args(args))
-        target = (Target(port=args.port, baudrate=args.baudrate, slave_id=args.slave_id) if args.port else
+        target = (Target(port=args.device, baudrate=args.baudrate, slave_id=args.slave_id) if args.device else
                   Target(host=args.tcp[0], tcp_port=args.tcp[1], slave_id=args.slave_id))
         config = RobotiqConfig(target=target, model=args.model, timeout_s=args.timeout, lost_after_s=args.lost_after,
                                reactivate_after_fault=args.reactivate)
@@ -84,8 +97,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ZeeError, OSError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    runner = HalRunner(hal, space=bus.KeySpace.from_env())
-    code = runner.serve()
+    runner = HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
+                       embedded_port=embedded_port(args))
+    code = runner.serve(standby=args.standby)
     if args.stats:
         print(json.dumps({**dataclasses.asdict(runner.stats()), "modbus_cycles": hal.cycles,
                           "modbus_writes": hal.writes, "reconnects": hal.reconnects, "errors": hal.errors}), flush=True)
