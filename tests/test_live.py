@@ -446,3 +446,24 @@ def test_sigint_at_any_moment_of_view_start_up_stops_it(tmp_path: Path) -> None:
         code = view.wait(10)
         assert time.monotonic() - sent < GONE_S, f"SIGINT at {moment} s"
         assert code in (0, 130, -signal.SIGINT), view.stderr.read() if view.stderr else ""
+
+
+def test_ctrl_c_while_the_cli_is_still_importing_exits_130_quietly(tmp_path: Path) -> None:
+    # The `zee` command's entry point (zee/__main__.py, also `python -m zee`). How long the import takes is
+    # measured here, so that the interrupts land inside it whatever the machine's load.
+    env = environment(tmp_path, uuid.uuid4().hex)
+    start = time.monotonic()
+    subprocess.run([sys.executable, "-c", "import zee.cli"], env=env, check=True, timeout=60)
+    importing = time.monotonic() - start
+    codes = []
+    for fraction in (0.5, 0.6, 0.7, 0.8, 0.9):
+        process = subprocess.Popen([sys.executable, "-m", "zee", "ls", "--port", str(bus.free_port())], env=env,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(importing * fraction)
+        process.send_signal(signal.SIGINT)
+        _, err = process.communicate(timeout=30)
+        assert "Traceback" not in err, (fraction, err[-2000:])
+        codes.append(process.returncode)
+    # 130 from the import or from the command; killed by the signal itself before Python handles it.
+    assert set(codes) <= {130, -signal.SIGINT}, codes
+    assert 130 in codes, codes
