@@ -23,8 +23,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._load import MachineLoad  # noqa: E402
-from zee import bus  # noqa: E402
+from bench._load import MachineLoad
+from zee import bus
 
 ROOT = Path(__file__).resolve().parents[1]
 
