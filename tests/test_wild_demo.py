@@ -48,3 +48,15 @@ def test_demo_never_streams_nor_moves_the_panda_arm(tmp_path: Path) -> None:
         for name, position in zip(state.names, state.position, strict=True):
             if name in arm:
                 assert position == pytest.approx(held[name], abs=1e-12)
+
+
+def test_the_demo_pinch_by_aperture_stays_within_what_the_tips_open_to() -> None:
+    """LEAP's index-middle pinch opens to 10.4 mm: the demo's 20 mm goal was refused and `zee demo` exited 1."""
+    from schemas.catalog import ActionListing, ActionSummary
+    from zee.cli import demo_goals
+
+    listing = ActionListing("h", [ActionSummary("pinch_tight", "pinch_tight", ["a", "b"], {"j": 1.0}),
+                                  ActionSummary("pinch_tight", "pinch_tight", ["a", "c"], {"j": 1.0})])
+    apertures = [g.aperture for g in demo_goals(listing, {("a", "b"): 0.0104, ("a", "c"): 0.08})]
+    assert apertures == [None, 0.0052, None]  # one pinch of each kind: a-b by aperture, a-c not
+    assert [g.aperture for g in demo_goals(listing)] == [None, 0.02, None]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import threading
 from collections import Counter
@@ -314,8 +315,13 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         return _print_result(result, time.monotonic() - start)
 
 
-def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
-    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open."""
+DEMO_APERTURE = 0.02  # m
+
+
+def demo_goals(catalog: ActionListing, open_gaps: dict[tuple[str, ...], float] | None = None) -> list[GraspGoal]:
+    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open.
+    The pinch goes to 20 mm, or to half its open gap (`open_gaps`: elements -> metres) where the tips open
+    less than that (LEAP's index-middle pinch opens to 10 mm)."""
     goals: list[GraspGoal] = []
     seen: set[str] = set()
     for action in catalog.actions:
@@ -323,9 +329,22 @@ def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
             seen.add(action.name)
             goals.append(GraspGoal(action.name, action.elements, closure=100.0))
             if action.kind == "pinch_tight":
-                goals.append(GraspGoal(action.name, action.elements, aperture=0.02))
+                gap = (open_gaps or {}).get(tuple(action.elements), math.inf)
+                aperture = DEMO_APERTURE if gap > DEMO_APERTURE else round(gap / 2, 4)
+                goals.append(GraspGoal(action.name, action.elements, aperture=aperture))
             goals.append(GraspGoal(action.name, action.elements, closure=0.0))
     return goals
+
+
+def _open_gaps(catalogs: Path, hand: str) -> dict[tuple[str, ...], float]:
+    """elements -> tip distance at the open pose, for the tight pinches of the catalog the extractor wrote."""
+    from zee.catalog_io import catalog_paths, read_catalog
+
+    try:
+        catalog = read_catalog(catalog_paths(catalogs, hand)[1])
+    except ZeeError:
+        return {}
+    return {tuple(a.elements): max(a.aperture.aperture) for a in catalog.actions if isinstance(a, PinchTight)}
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -346,7 +365,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 for column in ("goal", "result", "seconds"):
                     table.add_column(column)
                 failures = 0
-                goals = demo_goals(client.actions())
+                catalogs = Path(args.catalogs) if args.catalogs else default_catalog_dir()
+                goals = demo_goals(client.actions(), _open_gaps(catalogs, hand))
                 with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                               console=stderr, transient=True) as progress:
                     task = progress.add_task("grasps", total=len(goals))
