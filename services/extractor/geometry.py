@@ -8,13 +8,16 @@ penetration depth, about 50× faster than mesh–mesh); final poses are checked 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from itertools import combinations
 
 import coal
 import numpy as np
 import pinocchio as pin
 
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
+from services.extractor.clearance import SLACK, Clearance
 from zee.model import HandModel
 
 
@@ -44,8 +47,10 @@ def _skew(r: np.ndarray) -> np.ndarray:
 class TipGeometry:
     """Fingertip shapes of one hand, posed at a configuration by `set_configuration`."""
 
-    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE) -> None:
+    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE,
+                 clearance: Clearance | None = None) -> None:
         self.hand = hand
+        self.clearance = clearance
         self.exact = exact
         self.tolerance = tolerance
         self.data = hand.model.createData()
@@ -63,6 +68,8 @@ class TipGeometry:
         self._q_act = np.zeros(len(hand.actuated))
         self._clamp = True
         self._transforms = {}
+        # Joint values of the current configuration, for clearance certificates (None outside the limits).
+        self.full: np.ndarray | None = None
 
     def _shape(self, index: int) -> coal.CollisionGeometry:
         geometry = self.hand.geom.geometryObjects[index].geometry
@@ -70,7 +77,9 @@ class TipGeometry:
 
     def set_configuration(self, q_act: np.ndarray, clamp: bool = True, jacobians: bool = False) -> None:
         self._q_act, self._clamp = q_act, clamp
-        q = self.hand.pin_configuration(self.hand.full_positions(q_act, clamp))
+        full = self.hand.full_positions(q_act, clamp)
+        self.full = full if clamp else None
+        q = self.hand.pin_configuration(full)
         if jacobians:
             pin.computeJointJacobians(self.hand.model, self.data, q)
         else:
@@ -109,6 +118,43 @@ class TipGeometry:
                     best = witness
         assert best is not None, "fingers without tip geometry are filtered out before any distance query"
         return best
+
+    def lower_bound(self, finger1: str, finger2: str) -> float:
+        """A lower bound of `distance(finger1, finger2)`: mesh tips measured by their hulls, which contain them
+        (a hull–hull distance costs a hundredth of a mesh–mesh one)."""
+        best = math.inf
+        for i, shape1 in self.shapes[finger1]:
+            for j, shape2 in self.shapes[finger2]:
+                best = min(best, self.witness(i, convex(shape1), j, convex(shape2)).distance)
+        return best
+
+    def nearest_partners(self, fingers: tuple[str, ...], enough: float) -> dict[str, Witness]:
+        """For each finger, the witness of its nearest partner among `fingers` (the first pair in combination
+        order on a tie), or of one partner within `enough` when there is one: what a caller needs to tell
+        "within `enough`" from "this far".
+
+        Exact shapes are measured only where their hulls could be nearer than the nearest pair found: a
+        pair whose hull distance exceeds that (by more than coal's precision) cannot be the nearest."""
+        pairs = list(combinations(fingers, 2))
+        measured: dict[tuple[str, str], Witness] = {}
+        if not self.exact:
+            measured = {p: self.distance(*p) for p in pairs}
+        bounds = {p: (measured[p].distance if p in measured else self.lower_bound(*p)) for p in pairs}
+        nearest: dict[str, Witness] = {}
+        for f in fingers:
+            best: tuple[int, Witness] | None = None
+            for k, p in sorted(enumerate(p for p in pairs if f in p), key=lambda kp: bounds[kp[1]]):
+                if best is not None and (best[1].distance <= enough or
+                                         bounds[p] > max(best[1].distance, 0.0) + SLACK):
+                    break
+                if p not in measured:
+                    measured[p] = self.distance(*p)
+                w = measured[p]
+                if best is None or (w.distance, k) < (best[1].distance, best[0]):
+                    best = (k, w)
+            assert best is not None
+            nearest[f] = best[1]
+        return nearest
 
     def touching(self, finger1: str, finger2: str) -> bool:
         """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).

@@ -22,6 +22,7 @@ from itertools import combinations
 
 import numpy as np
 
+from services.extractor.clearance import Clearance
 from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, TipGeometry, Witness
 from services.extractor.selfcollision import Block, Pair, SelfCollision
 from zee.model import HandModel
@@ -61,8 +62,9 @@ class PinchSearch:
                  self_collision: bool = True) -> None:
         self.hand = hand
         self.tolerance = tolerance
-        self.hull = TipGeometry(hand, exact=False, tolerance=tolerance)
-        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance)
+        clearance = Clearance(hand)  # one for both: a certificate holds for the exact shapes
+        self.hull = TipGeometry(hand, exact=False, tolerance=tolerance, clearance=clearance)
+        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance, clearance=clearance)
         self.collision = SelfCollision(self.hull) if self_collision else None
         self.open = hand.open_q.copy()
         self.blocked: Block | None = None  # what stopped the last search that found nothing
@@ -157,10 +159,8 @@ class PinchSearch:
 
         def objective(x: np.ndarray, clamp: bool) -> tuple[float, np.ndarray]:
             geometry.set_configuration(self.full(box, x), clamp, jacobians=True)
-            witnesses = {p: geometry.distance(*p) for p in combinations(fingers, 2)}
             value, grad = 0.0, np.zeros(len(box.joints))
-            for f in fingers:
-                w = min((w for p, w in witnesses.items() if f in p), key=lambda w: w.distance)
+            for w in geometry.nearest_partners(fingers, reach).values():
                 if w.distance > reach:
                     value += w.distance - reach
                     grad += geometry.gradient(w)[box.joints]

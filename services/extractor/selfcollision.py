@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
+from services.extractor.clearance import SLACK, Clearance
 from services.extractor.geometry import TipGeometry, Witness, convex
 
 PATH_SAMPLES = 20  # intervals along open → pose when a path is checked (21 poses)
@@ -59,6 +60,8 @@ class SelfCollision:
             g.computeLocalAABB()
         self.center = np.array([g.aabb_center for g in self.exact]).reshape(-1, 3)
         self.radius = np.array([g.aabb_radius for g in self.exact])
+        self.clearance = posed.clearance if posed.clearance is not None else Clearance(hand)
+        self._distance_request = coal.DistanceRequest()
         self._collision_request = coal.CollisionRequest()
         self._contact_request = coal.CollisionRequest()
         self._contact_request.num_max_contacts = 16
@@ -112,13 +115,14 @@ class SelfCollision:
         a, b = pair
         return self.posed.witness(a, self.shape[a], b, self.shape[b])
 
-    def depth(self, pair: Pair, at_least: float = 0.0) -> float:
+    def depth(self, pair: Pair, at_least: float = 0.0, witness: Witness | None = None) -> float:
         """How far the pair overlaps (m, ≤ 0 when apart) at the current configuration.
 
         Convex shapes: coal's signed distance. With a mesh, the hull overlap bounds it from above; when that
         exceeds `at_least`, the exact shapes decide: apart → 0; separated by moving one `at_least` along
-        their contact normal → `at_least` (no deeper); else the hull overlap."""
-        depth = -self.witness(pair).distance
+        their contact normal → `at_least` (no deeper); else the hull overlap. `witness`: the pair's hull
+        witness at this configuration, when already measured."""
+        depth = -(witness or self.witness(pair)).distance
         if depth <= at_least or not (self.is_mesh[pair[0]] or self.is_mesh[pair[1]]):
             return depth
         return self._mesh_depth(pair, at_least, depth)
@@ -126,12 +130,15 @@ class SelfCollision:
     def _mesh_depth(self, pair: Pair, at_least: float, hull_depth: float) -> float:
         a, b = pair
         tf = self.posed.transform
-        # Each mesh against the other's hull first: cheaper, and apart there means apart exactly.
+        # Each mesh against the other's hull first: cheaper, and apart there means apart exactly. A distance
+        # rather than a collision test: no dearer, and what it finds certifies the pair for nearby poses.
         for mesh, hull in ((a, b), (b, a)):
             if self.is_mesh[mesh]:
                 self.posed.queries += 1
-                if not coal.collide(self.exact[mesh], tf(mesh), self.shape[hull], tf(hull), self._collision_request,
-                                    coal.CollisionResult()):
+                result = coal.DistanceResult()
+                coal.distance(self.exact[mesh], tf(mesh), self.shape[hull], tf(hull), self._distance_request, result)
+                if result.min_distance > 0:
+                    self.clearance.record(pair, self.posed.full, result.min_distance)
                     return 0.0
         result = coal.CollisionResult()
         self.posed.queries += 1
@@ -151,15 +158,23 @@ class SelfCollision:
         return hull_depth
 
     def deepest(self, pairs: list[Pair]) -> tuple[Pair, float] | None:
-        """A pair overlapping more than half the tolerance at the current configuration, or None."""
-        worst: tuple[Pair, float] | None = None
-        for p in self.near(pairs):
-            if not self._hulls_collide(p):
+        """A pair overlapping more than half the tolerance at the current configuration, or None.
+
+        Pairs certified apart by an earlier measurement (clearance.py) are not measured again; every other
+        pair's hull distance is kept as a certificate when positive."""
+        full, clearance = self.posed.full, self.clearance
+        near = self.near(pairs)
+        for p, bound in zip(near, clearance.bounds(near, full), strict=True):
+            if bound > SLACK:
                 continue
-            d = self.depth(p, self.tolerance / 2)
+            witness = self.witness(p)
+            if witness.distance > 0:
+                clearance.record(p, full, witness.distance)
+                continue
+            d = self.depth(p, self.tolerance / 2, witness)
             if d > self.tolerance / 2:
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
-        return worst
+        return None
 
     def penalty(self, pairs: list[Pair]) -> tuple[float, np.ndarray]:
         """Σ overlap over pairs (hull depth) and its gradient w.r.t. q_act, at the configuration last set with
