@@ -30,8 +30,9 @@ from zee.cliargs import (
     positive,
 )
 from zee.client import HandClient
-from zee.discovery import Unreachable, need, settle, wait_alive
+from zee.discovery import need, settle, wait_alive
 from zee.errors import ZeeError
+from zee.exitcodes import EXIT_CODES, EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, run_command
 from zee.handinput import HandOptions
 from zee.hands import DEFAULT_HAND, bundled
 from zee.lifecycle import AlreadyServed
@@ -43,19 +44,6 @@ if TYPE_CHECKING:
 stdout: Console = console()
 stderr: Console = console(stderr=True)
 
-# Exit codes of every command (listed in `zee --help` and the README).
-EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran and the answer is no: a goal that did not succeed, a service not alive
-EXIT_USAGE = 2  # bad arguments or input, refused before anything was sent
-EXIT_REFUSED = 3  # the service answered and said no (a typed reason: unknown_action, out_of_range, ...)
-EXIT_UNREACHABLE = 4  # nothing answered: no such service on the bus, or no reply in time
-EXIT_CODES = """exit codes:
-  0  done (a goal succeeded or holds an object)
-  1  the answer is no: a goal that did not succeed, a service not alive, no such action
-  2  bad arguments or input (nothing was sent)
-  3  refused by the service, with a typed reason (unknown_action, out_of_range, exists, ...)
-  4  unreachable: nothing serves the hand on the bus (is `zee up` running?), or no reply in time
-130  interrupted (Ctrl-C)"""
 
 
 def resolve_hand(urdf: str | None, srdf: str | None) -> tuple[Path, Path | None]:
@@ -210,8 +198,8 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
-def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
-    hand, source, options = _hand_source(args)
+def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
+    hand, source, options = hand_source
     if args.sim == "mujoco":
         _check_scene(source, args.scene, options)  # a bad scene file starts nothing
     if args.record:
@@ -245,9 +233,9 @@ def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
     return hand
 
 
-def _stack(args: argparse.Namespace, stop: threading.Event | None) -> Stack:
+def _stack(args: argparse.Namespace, stop: threading.Event | None, hand: str) -> Stack:
     return Stack(embedded_port(args), log_dir=None if args.verbose else default_log_dir(), stop_event=stop,
-                 listen=list(args.listen or []), connect=list(args.connect or []))
+                 listen=list(args.listen or []), connect=list(args.connect or []), hands=[hand])
 
 
 def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
@@ -274,8 +262,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     # Signals are caught from the start: a Ctrl-C at any moment stops what has started, and only that.
     with bus.stop_on_signals() as stop:
         try:
-            with _stack(args, stop) as stack:
-                hand = _start_stack(stack, args)
+            source = _hand_source(args)
+            with _stack(args, stop, source[0]) as stack:
+                hand = _start_stack(stack, args, source)
                 stderr.print(f"up: hand [bold]{hand}[/] is ready. Try:  zee grasp {hand} trig --elements <finger> "
                              "--closure 60   (Ctrl-C stops everything)")
                 died = stack.supervise()
@@ -345,10 +334,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.record and args.record.endswith(".mcap"):
         Path(args.record).unlink(missing_ok=True)
     try:
-        with _stack(args, None) as stack:
+        source = _hand_source(args)
+        with _stack(args, None, source[0]) as stack:
             with bus.stop_on_signals() as stop:  # start-up: a Ctrl-C stops what has started
                 stack.stop_event = stop
-                hand = _start_stack(stack, args)
+                hand = _start_stack(stack, args, source)
             stack.stop_event = None
             assert stack.session is not None
             with HandClient(stack.session, hand) as client:
@@ -381,7 +371,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except bus.PortInUse as exc:
         raise _busy(args, exc) from None
     if args.record:
-        from zee.logtools import log_info
+        from zee.log.info import log_info
 
         info = log_info([args.record])
         missing = sum(c.missing for c in info.channels.values())
@@ -471,7 +461,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own subcommands (each has `add_commands(subparsers)`).
-PLUGGED_COMMANDS = ("zee.logtools", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
+PLUGGED_COMMANDS = ("zee.log.cli", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
 
 SERVICES = {
     "extractor": ("services.extractor.service", "serve hand models and catalogs on Zenoh"),
@@ -652,12 +642,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-UNREACHABLE_CODES = (bus.ErrorCode.TIMEOUT, bus.ErrorCode.UNAVAILABLE)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
             return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
         parser = build_parser()
@@ -665,23 +653,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_OK
-        run: Callable[[argparse.Namespace], int] = args.run
-        return run(args)
-    except Unreachable as exc:
-        print(f"zee: unreachable: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (ZeeError, msgspec.ValidationError) as exc:
-        print(f"zee: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except bus.RpcError as exc:
-        unreachable = exc.code in UNREACHABLE_CODES
-        print(f"zee: {'unreachable' if unreachable else 'refused'}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE if unreachable else EXIT_REFUSED
-    except (TimeoutError, RuntimeError) as exc:
-        print(f"zee: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    except KeyboardInterrupt:
-        return 130
+        command: Callable[[argparse.Namespace], int] = args.run
+        return command(args)
+
+    return run_command(run)
 
 
 if __name__ == "__main__":
