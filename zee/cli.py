@@ -199,6 +199,9 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
+EXTRACTION_TIMEOUT = 3600.0  # s, a hung extractor; a failed one is reported when it exits
+
+
 def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
     hand, source, options = hand_source
     if args.sim == "mujoco":
@@ -228,6 +231,10 @@ def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str,
     logs = f"; logs in {stack.log_dir} (-v shows them here)" if stack.log_dir else ""
     stderr.print(f"starting extractor, commander and {hal} for [bold]{hand}[/] on {bus.loopback(stack.port)} "
                  f"(catalogs and custom actions in {catalogs}{logs}) ...")
+    # The first extraction of a big hand takes minutes on a busy machine: no deadline while the extractor
+    # process runs (wait_ready raises as soon as it exits), the usual one for the services after it.
+    with stderr.status(f"extracting the primitives of {hand} (once: the catalog is kept in {catalogs})"):
+        stack.wait_ready(hand, timeout=EXTRACTION_TIMEOUT, services=("extractor",))
     stack.wait_ready(hand, timeout=60)
     if args.hal == "robotiq-emulator":
         stack.wait_controllable(hand, timeout=60)  # the gripper activates first
