@@ -23,6 +23,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from statewatch import StateWatch
 
 from schemas.custom import Defined, DefinitionRequest, Described, DescribeRequest
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint
@@ -34,7 +35,7 @@ from zee.hands import bundled
 from zee.model import HandModel
 from zee.router import RouterProcess, client_env
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -118,26 +119,6 @@ class WitnessHal(DummyHal):
         super().move(ref)
 
 
-class States:
-    """The latest HandState of one hand, as some session receives it."""
-
-    def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.count = 0
-        self.latest: HandState | None = None
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        self.count += 1
-        self.latest = state
-
-    def position(self) -> np.ndarray:
-        assert self.latest is not None
-        return np.array(self.latest.position)
-
-    def close(self) -> None:
-        self._sub.close()
-
-
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     d = Deployment(tmp_path_factory.mktemp("acl"))
@@ -183,11 +164,9 @@ def flood(session: zenoh.Session, key: str, messages: list[object], seconds: flo
 
 def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployment, hal: HalRunner,
                                                             operator: zenoh.Session) -> None:
-    states = States(operator, HAND)
+    states = StateWatch(operator, HAND)
     try:
-        time.sleep(0.3)
-        assert states.count > 0, "the operator session receives nothing at all"
-        before = states.position()
+        before = np.array(states.fresh(5).position)  # the operator session receives states
         # Fully valid set-points (every joint to its upper limit, a goal id of their own): only the
         # policy can stop them. The commander streams holding set-points meanwhile, so the HAL's
         # applied count grows anyway; the goal ids that reached move() tell whose were applied.
@@ -195,17 +174,14 @@ def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployme
         rogue = [JointSetpoint(hand=HAND, seq=i, stamp_ns=time.time_ns(), names=list(core.names),
                                position=core.upper.tolist(), goal_id=f"rogue{i}") for i in range(100)]
         sent = flood(operator, bus.KeySpace().hand(HAND).setpoint, rogue, 0.6)
-        time.sleep(0.2)
+        states.fresh(5, states=20)  # the HAL has looped on well past the flood
         assert sent > 50
         witness = hal.hal
         assert isinstance(witness, WitnessHal)
         assert not {g for g in witness.goals if g and g.startswith("rogue")}
         assert hal.stats().setpoint_garbage == 0 and hal.stats().setpoints_rejected == 0
-        assert np.allclose(states.position(), before, atol=1e-6), "the hand moved"
-        # The rogue session was alive the whole time: it kept receiving states.
-        count = states.count
-        time.sleep(0.1)
-        assert states.count > count
+        assert np.allclose(states.fresh(5).position, before, atol=1e-6), "the hand moved"
+        # (the rogue session was alive the whole time: it kept receiving states)
     finally:
         states.close()
     assert deployment.denied("operator", "Put (ingress)", f"zee/{HAND}/setpoint"), deployment.router_log()[-3000:]
@@ -228,7 +204,7 @@ def test_a_hal_may_publish_only_its_own_state(deployment: Deployment, hal: HalRu
                                               operator: zenoh.Session) -> None:
     # hal-left's credentials, but the state key of another hand: the router drops it.
     with bus.open_session(session_config("hal-left", deployment.router.endpoint)) as impostor:
-        states = States(operator, "right")
+        states = StateWatch(operator, "right")
         try:
             time.sleep(0.3)
             fake = HandState(hand="right", seq=0, stamp_ns=time.time_ns(), names=["j"], position=[0.0])

@@ -57,6 +57,7 @@ def test_missing_file(tmp_path: Path) -> None:
     assert "nothing.urdf" in str(info.value)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("case", ["xml syntax", "missing mesh", "mimic cycle"])
 def test_cli_exits_nonzero_and_writes_nothing(case: str, tmp_path: Path) -> None:
     urdf, srdf, _, text = CASES[case]
@@ -70,6 +71,7 @@ def test_cli_exits_nonzero_and_writes_nothing(case: str, tmp_path: Path) -> None
     assert not out.exists()
 
 
+@pytest.mark.process
 def test_cli_missing_file_names_it(tmp_path: Path) -> None:
     command = [sys.executable, "-m", "zee.cli", "extract", str(tmp_path / "a.urdf"), str(tmp_path / "b.srdf")]
     run = subprocess.run(command, capture_output=True, text=True, timeout=60)

@@ -82,6 +82,7 @@ def test_env_overrides_and_config_file(tmp_path: Path) -> None:
         bus.session_config(env={"ZEE_MODE": "server"})
 
 
+@pytest.mark.process
 def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest.MonkeyPatch, port: int) -> None:
     for name in ("ZEE_ZENOH_CONFIG", "ZEE_MODE", "ZEE_CONNECT", "ZEE_LISTEN"):
         monkeypatch.delenv(name, raising=False)
@@ -105,6 +106,7 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest
         assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=5.0)
 
 
+@pytest.mark.process
 def test_clients_talk_through_a_python_router(port: int) -> None:
     key = "zee/h1/rpc/list"
     with (
@@ -176,6 +178,7 @@ def _serve_grasp(goal: GraspGoal, _query: zenoh.Query) -> GoalAccepted:
     return GoalAccepted(goal_id=f"{goal.action}-{len(goal.elements)}")
 
 
+@pytest.mark.process
 def test_rpc_roundtrip_and_typed_errors(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = bus.KeySpace().hand("h1").rpc("grasp")
@@ -219,6 +222,7 @@ def _raw_error(session: zenoh.Session, key: str, payload: bytes | None, encoding
     return bus.decode_payload(err.payload.to_bytes(), ErrorReply, err.encoding)
 
 
+@pytest.mark.process
 @pytest.mark.parametrize(
     ("payload", "encoding", "fragment"),
     [
@@ -247,6 +251,7 @@ def test_garbage_and_wrong_typed_requests_get_bad_request(
         qbl.undeclare()
 
 
+@pytest.mark.process
 def test_json_requests_get_json_replies_and_empty_payload_means_defaults(
     pair: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
@@ -270,6 +275,7 @@ def test_json_requests_get_json_replies_and_empty_payload_means_defaults(
         qbl.undeclare()
 
 
+@pytest.mark.process
 def test_call_raises_unavailable_and_timeout(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     t0 = time.monotonic()
@@ -299,6 +305,7 @@ def test_call_raises_unavailable_and_timeout(pair: tuple[zenoh.Session, zenoh.Se
 # --------------------------------------------------------------------------- streams
 
 
+@pytest.mark.process
 def test_typed_subscriber_counts_garbage_and_keeps_going(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = "zee/h1/state"
@@ -321,6 +328,7 @@ def test_typed_subscriber_counts_garbage_and_keeps_going(pair: tuple[zenoh.Sessi
         sub.close()
 
 
+@pytest.mark.process
 def test_drained_subscriber_hands_samples_over_on_the_callers_thread(
     pair: tuple[zenoh.Session, zenoh.Session],
 ) -> None:
@@ -347,6 +355,7 @@ def test_drained_subscriber_hands_samples_over_on_the_callers_thread(
         sub.close()
 
 
+@pytest.mark.process
 def test_key_cache_declares_each_key_once_up_to_its_limit(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     _, b = pair
     keys = bus.KeyCache(b, limit=2)
@@ -357,6 +366,7 @@ def test_key_cache_declares_each_key_once_up_to_its_limit(pair: tuple[zenoh.Sess
     assert keys.declared() == []
 
 
+@pytest.mark.process
 def test_flush_sends_what_was_batched_in_order(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     got: list[int] = []
@@ -376,6 +386,7 @@ def test_flush_sends_what_was_batched_in_order(pair: tuple[zenoh.Session, zenoh.
         sub.close()
 
 
+@pytest.mark.process
 def test_latched_publisher_reaches_late_subscriber(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = "zee/h1/catalog"
@@ -394,6 +405,7 @@ def test_latched_publisher_reaches_late_subscriber(pair: tuple[zenoh.Session, ze
         apub.undeclare()
 
 
+@pytest.mark.process
 def test_presence_sees_tokens_declared_before_and_after(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     space = bus.KeySpace()
@@ -459,6 +471,7 @@ def listener(port: int) -> Iterator[zenoh.Session]:
         yield s
 
 
+@pytest.mark.process
 def test_second_process_rpc_and_presence_lost_on_sigkill(listener: zenoh.Session, port: int) -> None:
     with bus.PresenceWatcher(listener, bus.KeySpace()) as watch:
         child = _spawn(port, "kid")
@@ -478,6 +491,7 @@ def test_second_process_rpc_and_presence_lost_on_sigkill(listener: zenoh.Session
     assert lost_after < 1.0
 
 
+@pytest.mark.process
 def test_hung_process_is_noticed_within_the_shortened_lease(listener: zenoh.Session, port: int) -> None:
     with bus.PresenceWatcher(listener, bus.KeySpace()) as watch:
         child = _spawn(port, "frozen")
@@ -495,6 +509,7 @@ def test_hung_process_is_noticed_within_the_shortened_lease(listener: zenoh.Sess
     assert 0.2 < lost_after < 2.0
 
 
+@pytest.mark.process
 def test_sigterm_stops_cleanly_and_withdraws_presence(listener: zenoh.Session, port: int) -> None:
     with bus.PresenceWatcher(listener, bus.KeySpace()) as watch:
         child = _spawn(port, "polite")

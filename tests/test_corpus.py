@@ -22,6 +22,7 @@ def test_corpus_hand_extracts(name: str) -> None:
     assert result.catalog.urdf_sha256 == hand.urdf_sha256
 
 
+@pytest.mark.process
 def test_malformed_heri_plugin_names_file_and_line(tmp_path: Path) -> None:
     urdf, srdf = corpus_files("heri_II_heriPlugin")
     with pytest.raises(XmlSyntaxError) as info:
@@ -79,6 +80,7 @@ def test_catalog_round_trip_is_exact(tmp_path: Path) -> None:
     assert "kind: pinch_tight" in yaml_path.read_text()
 
 
+@pytest.mark.process
 def test_two_runs_write_byte_identical_files(tmp_path: Path) -> None:
     urdf, srdf = corpus_files("schunk")
     outputs = []
@@ -90,6 +92,7 @@ def test_two_runs_write_byte_identical_files(tmp_path: Path) -> None:
     assert outputs[0] == outputs[1] and len(outputs[0]) == 2
 
 
+@pytest.mark.process
 def test_json_contract(tmp_path: Path) -> None:
     import json
 

@@ -39,6 +39,7 @@ def test_config_dir_follows_xdg_then_home(tmp_path: Path) -> None:
     assert credentials.config_dir({credentials.ENV_CONFIG_DIR: "/x", "XDG_CONFIG_HOME": "/y"}) == Path("/x")
 
 
+@pytest.mark.process
 def test_processes_starting_together_share_one_password(tmp_path: Path) -> None:
     code = "from zee import credentials; print(credentials.installation().password)"
     env = {**os.environ, credentials.ENV_CONFIG_DIR: str(tmp_path / "race")}
@@ -57,6 +58,7 @@ def test_client_config_opens_as_it_is(tmp_path: Path) -> None:
     assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == credentials.installation(env).user
 
 
+@pytest.mark.process
 def test_the_embedded_mesh_needs_the_credentials(port: int, zee_config_dir: Path) -> None:
     with bus.open_session(bus.embedded_config(port, seed=True)) as seed:
         with bus.open_session(bus.embedded_config(port, seed=False)) as member:
@@ -103,6 +105,7 @@ def test_deployment_secrets_are_generated_once_per_user(tmp_path: Path) -> None:
     assert dictionary.read_text() == before  # a restart keeps the passwords
 
 
+@pytest.mark.process
 def test_router_binds_loopback_and_warns_without_auth_elsewhere(tmp_path: Path) -> None:
     from zee import router
 
@@ -117,6 +120,7 @@ def test_router_binds_loopback_and_warns_without_auth_elsewhere(tmp_path: Path) 
     assert "without authentication" not in log2.read_text()
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("user", ["operator"])
 def test_deployment_secrets_work_with_the_hardened_router(tmp_path: Path, user: str) -> None:
     secrets_dir = tmp_path / "secrets"

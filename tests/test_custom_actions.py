@@ -165,6 +165,7 @@ def ask(session: zenoh.Session, key: str, payload: bytes) -> bytes | ErrorReply:
     raise AssertionError(f"no reply on {key}")
 
 
+@pytest.mark.process
 def test_runtime_definition_service_in_order(tmp_path: Path) -> None:
     """The reference framework's service tests, in order, on one running extractor."""
     five = bundled()["five_finger"]
@@ -236,6 +237,7 @@ def check_phases(result: GoalResult, steps: list[TimedStep], sent_ns: int) -> No
         assert previous.status in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
 
 
+@pytest.mark.process
 def test_svh_timed_wide_grasp(showcase: Stack) -> None:
     with HandClient(showcase.session, "svh") as svh:
         timed = next(a for a in svh.actions().actions if a.name == "timed_wide_grasp")
@@ -252,6 +254,7 @@ def test_svh_timed_wide_grasp(showcase: Stack) -> None:
         svh.grasp(GraspGoal("single_joint_multiple_tips_3", ["left_hand_Finger_Spread"], closure=0.0), timeout=20)
 
 
+@pytest.mark.process
 def test_heri_drill_defined_at_run_time(showcase: Stack) -> None:
     session = showcase.session
     hold = ComposedDefinition("hold_handle", [InnerAction("trig", ["finger_2"]), InnerAction("trig", ["finger_3"]),

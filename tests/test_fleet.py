@@ -23,7 +23,7 @@ from zee.client import HandClient
 from zee.hands import bundled
 from zee.router import RouterProcess, client_env
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 HANDS = {"left": bundled()["five_finger"], "right": bundled()["three_finger"]}
 FINGER = {"left": "index", "right": "finger_a"}

@@ -233,6 +233,7 @@ def runner(hal: FollowerHal, port: int, client: Client) -> Iterator[HalRunner]:
         r.stop()
 
 
+@pytest.mark.process
 def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
     assert hal.opened
     start_seq = client.last().seq
@@ -257,6 +258,7 @@ def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunn
     assert hal.closed
 
 
+@pytest.mark.process
 def test_setpoints_are_clamped_to_joint_limits(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
     client.pub.put(sp([3.0, -2.0], velocity=[10.0, -10.0], max_effort=[5.0, 5.0]))
     assert eventually(lambda: client.last().position == [1.5, -0.5])
@@ -268,6 +270,7 @@ def test_setpoints_are_clamped_to_joint_limits(hal: FollowerHal, runner: HalRunn
     assert runner.stats().clamped >= 1
 
 
+@pytest.mark.process
 def test_watchdog_holds_when_setpoints_stop(port: int, client: Client) -> None:
     hal = FollowerHal(watchdog_s=0.2)
     runner = run_hal(hal, port)
@@ -294,6 +297,7 @@ def test_watchdog_holds_when_setpoints_stop(port: int, client: Client) -> None:
         runner.stop()
 
 
+@pytest.mark.process
 def test_garbage_setpoints_are_counted_and_the_hal_keeps_running(
     hal: FollowerHal, runner: HalRunner, client: Client
 ) -> None:
@@ -317,6 +321,7 @@ def test_garbage_setpoints_are_counted_and_the_hal_keeps_running(
     assert (st.setpoint_garbage, st.setpoints_rejected, st.setpoints_applied) == (4, 1, 1)
 
 
+@pytest.mark.process
 def test_exceptions_in_move_and_sense_become_faults(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
     hal.fail_move.set()
     seq = client.last().seq
@@ -341,6 +346,7 @@ def test_exceptions_in_move_and_sense_become_faults(hal: FollowerHal, runner: Ha
     assert st.move_failures > 0 and st.sense_failures > 0
 
 
+@pytest.mark.process
 def test_hal_is_present_while_it_runs(port: int, client: Client) -> None:
     with bus.PresenceWatcher(client.session, bus.KeySpace()) as watch:
         runner = run_hal(FollowerHal(), port)
@@ -351,6 +357,7 @@ def test_hal_is_present_while_it_runs(port: int, client: Client) -> None:
         assert watch.wait(HAND, alive=False, timeout=2.0)
 
 
+@pytest.mark.process
 def test_hal_info_tells_kind_rate_joints_and_its_session(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
     def ask() -> list[zenoh.Reply]:
         return [r for r in client.session.get(hal_info_key(client.keys), timeout=1.0) if r.ok is not None]
@@ -382,6 +389,7 @@ HAL_PROCESS = textwrap.dedent(
 )
 
 
+@pytest.mark.process
 def test_hal_process_serves_until_sigterm_and_exits_cleanly(port: int, client: Client) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("ZEE_")}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])

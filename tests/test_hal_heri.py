@@ -26,12 +26,12 @@ import pytest
 import zenoh
 import zmq
 from conftest import CORPUS, eventually
+from statewatch import StateWatch
 
 from schemas import ActionCatalog
 from schemas.catalog import InnerAction, TimedStep, Trig
 from schemas.custom import ComposedDefinition, Defined, DefinitionRequest, TimedDefinition
 from schemas.messages import (
-    Fault,
     GoalAccepted,
     GoalResult,
     GoalStatus,
@@ -47,7 +47,7 @@ from zee import bus
 from zee.hal import HalRunner, Reference
 from zee.model import HandModel
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(60)]
 
 ROOT = Path(__file__).resolve().parents[1]
 HERI_DIR = CORPUS / "heri_II"
@@ -209,35 +209,6 @@ class Observer:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
-
-
-class StateWatch:
-    """The HAL's ``<hand>/state`` stream as the test sees it on Zenoh."""
-
-    def __init__(self, session: zenoh.Session, hand: str = HAND) -> None:
-        self.cond = threading.Condition()
-        self.latest: HandState | None = None
-        self.count = 0
-        self.seen: dict[str, Fault] = {}  # every fault code ever published, with its last message
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        with self.cond:
-            self.latest = state
-            self.count += 1
-            for f in state.faults:
-                self.seen[f.code] = f
-            self.cond.notify_all()
-
-    def wait(self, predicate: Callable[[HandState], bool], timeout: float, what: str = "condition") -> HandState:
-        with self.cond:
-            ok = self.cond.wait_for(lambda: self.latest is not None and predicate(self.latest), timeout)
-            assert ok, f"{what} not met within {timeout} s; last state: {self.latest}"
-            assert self.latest is not None
-            return self.latest
-
-    def close(self) -> None:
-        self._sub.close()
 
 
 def pos(state: HandState, joint: str) -> float:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import corpus_files
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from schemas.sim import Scene
@@ -19,7 +20,6 @@ from services.commander.core import MIN_TOLERANCE, TOLERANCE_FRACTION
 from services.hal_mujoco.build import COUPLING_ERROR_BOUND
 from services.hal_mujoco.scene import SceneError, load_scene, scene_path, shipped_scenes
 from services.hal_mujoco.sim import SimHand
-from tests.conftest import corpus_files
 from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
@@ -103,6 +103,7 @@ def test_bad_scene_is_refused_naming_file_and_field(case: str, tmp_path: Path) -
     assert info.value.code == "bad_scene"
 
 
+@pytest.mark.process
 def test_bad_scene_starts_nothing(tmp_path: Path) -> None:
     path = tmp_path / "bad.yaml"
     path.write_text(BAD_SCENES["negative_mass"][0])
@@ -158,6 +159,7 @@ def within_tolerance(model: HandModel, error: dict[str, float]) -> bool:
 CONTACT_KINDS = ("pinch_tight", "multi_pinch_tight", "single_joint_multiple_tips")
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("hand", sorted(FREE_AIR))
 def test_every_primitive_reaches_its_pose_in_free_air(stack: Stack, hand: str) -> None:
     """Each primitive to 100 % and back to 0 %: succeeded with every joint within the commander's tolerance
@@ -207,6 +209,7 @@ SEQUENCE = [
 ]
 
 
+@pytest.mark.process
 def test_same_sequence_gives_same_results_on_dummy_and_mujoco(stack: Stack) -> None:
     assert stack.session is not None
     statuses: dict[str, list[str]] = {}
@@ -219,12 +222,13 @@ def test_same_sequence_gives_same_results_on_dummy_and_mujoco(stack: Stack) -> N
     assert len(statuses["ff"]) == len(SEQUENCE) and "none" not in statuses["ff"]
 
 
+@pytest.mark.process
 def test_snapshot_and_status(stack: Stack) -> None:
     from schemas.sim import SimStatus, Snapshot, SnapshotRequest, StatusRequest
     from services.hal_mujoco.service import sim_key
 
     assert stack.session is not None
-    from tests.test_mujoco_grasps import sim_call
+    from test_mujoco_grasps import sim_call
 
     keys = bus.KeySpace().hand("ff")
     with hals(stack, "ff"):
@@ -237,6 +241,7 @@ def test_snapshot_and_status(stack: Stack) -> None:
     assert snap.png.startswith(b"\x89PNG") and (snap.width, snap.height) == (320, 240)
 
 
+@pytest.mark.process
 def test_hal_killed_mid_goal_aborts(stack: Stack) -> None:
     assert stack.session is not None
     stack.hal_mujoco(source("pg", "parallel_gripper"), name="hal_pg")
@@ -256,6 +261,7 @@ def gl_available() -> bool:
     return subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60).returncode == 0
 
 
+@pytest.mark.process
 def test_render_writes_a_png_of_the_scene(tmp_path: Path) -> None:
     if not gl_available():
         pytest.skip("no offscreen OpenGL (EGL): libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 (see README)")

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 from conftest import CORPUS, ROOT
+from statewatch import StateWatch
 
 from schemas.messages import ErrorCode, GoalStatus, GraspGoal, HandState, JointSetpoint
 from services.hal_robotiq.emulator import CORRUPTIONS, RobotiqEmulator
@@ -29,6 +30,8 @@ from zee.client import HandClient
 from zee.hal import HalRunner
 from zee.model import HandModel
 from zee.stack import Stack
+
+pytestmark = pytest.mark.process
 
 HAND = "rq"  # for the tests without an extractor; the others use the description's robot name
 WILD = Path(os.environ.get("ZEE_HANDS_WILD", ROOT.parent / "shared" / "hands-wild"))
@@ -55,33 +58,16 @@ def source_2f140() -> tuple[str, HandModel]:
     return source("2f140")
 
 
-class StateWatch:
+class GripperWatch(StateWatch):
+    """... and the efforts published while the knuckle was reported stalled."""
+
     def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.cond = threading.Condition()
-        self.latest: HandState | None = None
-        self.count = 0
-        self.seen: dict[str, float] = {}  # fault code -> monotonic time first seen
-        self.stalled_effort: list[float] = []  # efforts published while the knuckle was reported stalled
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
+        self.stalled_effort: list[float] = []
+        super().__init__(session, hand)
 
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        with self.cond:
-            self.latest, self.count = state, self.count + 1
-            for f in state.faults:
-                self.seen.setdefault(f.code, time.monotonic())
-            if state.stalled and state.effort:
-                self.stalled_effort.append(state.effort[0])
-            self.cond.notify_all()
-
-    def wait(self, predicate: Callable[[HandState], bool], timeout: float, what: str) -> HandState:
-        with self.cond:
-            assert self.cond.wait_for(lambda: self.latest is not None and predicate(self.latest), timeout), \
-                f"{what} not within {timeout} s; last state {self.latest}"
-            assert self.latest is not None
-            return self.latest
-
-    def close(self) -> None:
-        self._sub.close()
+    def observe(self, state: HandState) -> None:
+        if state.stalled and state.effort:
+            self.stalled_effort.append(state.effort[0])
 
 
 def fatal(state: HandState) -> bool:
@@ -142,7 +128,7 @@ class EmulatorProcess:
 class Rig:
     stack: Stack
     client: HandClient
-    watch: StateWatch
+    watch: GripperWatch
     hal: RobotiqHal
     model: HandModel
     emulator: EmulatorProcess
@@ -200,7 +186,7 @@ def rig(tmp_path: Path, link: str, *, gripper: str = "2f140", object_width: floa
         runner = HalRunner(hal, config=bus.embedded_config(stack.port, seed=False),
                            space=bus.KeySpace())
         assert stack.session is not None
-        watch = StateWatch(stack.session, hand)
+        watch = GripperWatch(stack.session, hand)
         runner.start()
         r = Rig(stack, HandClient(stack.session, hand), watch, hal, model, emulator, start_emulator)
         try:
@@ -216,8 +202,7 @@ def wait_ready(r: Rig, timeout: float = 15.0) -> None:
     r.watch.wait(lambda s: bool(s.names) and not fatal(s), timeout, "an activated gripper")
     count = r.watch.count  # and a few more clean states, so the commander has seen one too
     r.watch.wait(lambda s: r.watch.count > count + 20 and not fatal(s), timeout, "activated, still")
-    with r.watch.cond:
-        r.watch.seen.clear()  # from here on, `seen` holds what happened after activation
+    r.watch.forget_faults()  # from here on, the faults seen are what happened after activation
 
 
 def send_when_accepted(r: Rig, goal: GraspGoal, timeout: float = 10.0) -> str:
@@ -312,7 +297,7 @@ def test_link_cut_mid_goal_aborts_and_reconnects(tmp_path: Path, link: str) -> N
         result = results[0][1]
         assert result is not None and result.status == GoalStatus.ABORTED, result  # type: ignore[attr-defined]
         assert LinkFault.LOST in result.reason  # type: ignore[attr-defined]
-        lost_after = r.watch.seen[LinkFault.LOST] - cut
+        lost_after = r.watch.first_seen[LinkFault.LOST] - cut
         assert lost_after < 0.2, f"link loss published {lost_after * 1e3:.0f} ms after the cut"
         assert arrived - cut < 0.5  # the result itself (includes this thread's wake-up on a loaded host)
         r.emulator = r.start_emulator()  # link back: a new gripper, not activated

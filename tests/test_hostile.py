@@ -27,7 +27,7 @@ from zee.client import HandClient
 from zee.hands import bundled
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 
 HAND = "victim"
 FIVE = bundled()["five_finger"]

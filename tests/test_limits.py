@@ -72,6 +72,7 @@ def many_fingers_hand(directory: Path, fingers: int, joints_per_finger: int = 4)
                       f'<robot name="big">{"".join(groups)}</robot>')
 
 
+@pytest.mark.process
 def test_a_thousand_joint_description_is_refused_fast_and_small(tmp_path: Path) -> None:
     urdf, srdf = many_fingers_hand(tmp_path, 250)  # 1000 moving joints, 1001 links
     result = probe(urdf, srdf)
@@ -81,6 +82,7 @@ def test_a_thousand_joint_description_is_refused_fast_and_small(tmp_path: Path) 
     assert float(result["peak_mb"]) < 500
 
 
+@pytest.mark.process
 def test_a_limit_names_how_to_raise_it_and_raising_it_works(tmp_path: Path) -> None:
     urdf, srdf = many_fingers_hand(tmp_path, 3)  # 12 moving joints
     refused = probe(urdf, srdf, ZEE_MAX_MOVING_JOINTS="8")
@@ -98,6 +100,7 @@ def hand_with_mesh(directory: Path, mesh: Path) -> tuple[Path, Path]:
     return write_hand(directory, urdf, SRDF)
 
 
+@pytest.mark.process
 def test_a_huge_mesh_is_refused_before_it_is_read(tmp_path: Path) -> None:
     mesh = tmp_path / "huge.stl"
     with mesh.open("wb") as f:  # 100 MB, sparse: nothing is written but its size
@@ -124,6 +127,7 @@ def flat_stl(path: Path, triangles: int) -> None:
             f.write(struct.pack("<12fH", 0, 0, 1, x, y, 0, x + 0.01, y, 0, x, y + 0.01, 0, 0))
 
 
+@pytest.mark.process
 def test_a_flat_mesh_is_a_typed_error_not_a_crash(tmp_path: Path) -> None:
     flat_stl(tmp_path / "flat.stl", 2000)
     urdf, srdf = hand_with_mesh(tmp_path, tmp_path / "flat.stl")
@@ -245,6 +249,7 @@ def test_incremental_definitions_keep_the_whole_file_rules(five_finger) -> None:
     assert [a.name for a in actions.custom] == ["c0"]
 
 
+@pytest.mark.process
 def test_an_error_reply_quotes_a_huge_input_only_in_part(pair) -> None:
     server, client = pair
     name = "x" * (1 << 20)

@@ -29,7 +29,11 @@ from zee import bus
 pytestmark = pytest.mark.timeout(900)
 
 HAND = "five_finger"
-RUNS = int(os.environ.get("ZEE_LIVE_RUNS", "50"))  # invocations per command (the contract is 50)
+# Invocations per command. Issue #13's contract is 50 of each (250 fresh processes, ~4 min): the acceptance run,
+# `ZEE_LIVE_RUNS=50 python -m pytest tests/test_live.py`. The default run makes 10 of each: every invocation is a
+# new process discovering the same stack the same way, so 50 first-time discoveries already catch a race that
+# shows once in tens, and the other 200 cost 3 minutes of the suite for the same code path.
+RUNS = int(os.environ.get("ZEE_LIVE_RUNS", "10"))
 GONE_S = 2.0  # every child of a stopped or killed `zee up` is gone within this
 
 
@@ -162,6 +166,7 @@ def check(name: str, result: subprocess.CompletedProcess) -> bool:
     return any(row["name"] == "trig" and row["elements"] == ["index"] for row in json.loads(result.stdout))
 
 
+@pytest.mark.process
 def test_every_client_command_works_first_time_against_a_running_stack(up: Up, tmp_path: Path) -> None:
     """Each command RUNS times in a row, each a fresh process started as the previous one ended."""
     failures: dict[str, list[str]] = {}
@@ -176,6 +181,7 @@ def test_every_client_command_works_first_time_against_a_running_stack(up: Up, t
     assert not failures, failures
 
 
+@pytest.mark.process
 def test_commands_work_right_after_up_says_ready(tmp_path: Path) -> None:
     """A fresh `zee up`, and the moment it says ready, every command once: several restarts."""
     failures: list[str] = []
@@ -193,6 +199,7 @@ def test_commands_work_right_after_up_says_ready(tmp_path: Path) -> None:
     assert not failures, failures
 
 
+@pytest.mark.process
 def test_unreachable_and_refused_have_their_exit_codes_and_say_what_was_awaited(up: Up) -> None:
     missing = zee(up, "grasp", "nohand", "trig", "--elements", "index", "--closure", "5", "--timeout", "1")
     assert missing.returncode == 4
@@ -210,6 +217,7 @@ def test_unreachable_and_refused_have_their_exit_codes_and_say_what_was_awaited(
 # ------------------------------------------------------------------------------------ lifecycle
 
 
+@pytest.mark.process
 def test_sigint_at_any_moment_of_start_up_leaves_no_service(tmp_path: Path) -> None:
     probe = Up(bus.free_port(), tmp_path)
     ready_s = probe.wait_ready()
@@ -227,6 +235,7 @@ def test_sigint_at_any_moment_of_start_up_leaves_no_service(tmp_path: Path) -> N
         assert "exited with code" not in stack.output, stack.output
 
 
+@pytest.mark.process
 def test_a_killed_up_takes_its_services_with_it(tmp_path: Path) -> None:
     stack = Up(bus.free_port(), tmp_path)
     stack.wait_ready()
@@ -235,6 +244,7 @@ def test_a_killed_up_takes_its_services_with_it(tmp_path: Path) -> None:
     assert not wait_gone(stack.tag, GONE_S)
 
 
+@pytest.mark.process
 def test_up_exits_naming_a_service_that_died(tmp_path: Path) -> None:
     stack = Up(bus.free_port(), tmp_path)
     stack.wait_ready()
@@ -246,6 +256,7 @@ def test_up_exits_naming_a_service_that_died(tmp_path: Path) -> None:
     assert not wait_gone(stack.tag, GONE_S)
 
 
+@pytest.mark.process
 def test_a_second_stack_or_service_for_a_live_hand_is_refused_naming_it(up: Up) -> None:
     second = subprocess.run([sys.executable, "-m", "zee.cli", "up", "--port", str(up.port), "--no-record"],
                             env=up.env, capture_output=True, text=True, timeout=60)
@@ -256,6 +267,7 @@ def test_a_second_stack_or_service_for_a_live_hand_is_refused_naming_it(up: Up) 
     assert zee(up, "health", "--service", "hal", "--hand", HAND).returncode == 0  # the first is untouched
 
 
+@pytest.mark.process
 def test_a_busy_port_is_one_line_naming_it_and_the_flag(up: Up, tmp_path: Path) -> None:
     result = subprocess.run([sys.executable, "-m", "zee.cli", "record", "-o", str(tmp_path / "r.mcap"),
                              "--listen", f"tcp/127.0.0.1:{up.port}", "--duration", "1"],
@@ -278,6 +290,7 @@ def test_a_busy_port_is_one_line_naming_it_and_the_flag(up: Up, tmp_path: Path) 
 # ------------------------------------------------------------------------------------ custom actions
 
 
+@pytest.mark.process
 def test_definitions_persist_under_plain_up_and_can_be_replaced_and_removed(tmp_path: Path) -> None:
     port = bus.free_port()
     old_umask = os.umask(0o022)
@@ -354,6 +367,7 @@ with zenoh.open(conf) as s:
 """
 
 
+@pytest.mark.process
 def test_a_client_with_only_zenoh_and_json_reads_feedback_and_result(up: Up) -> None:
     from zee import credentials
 
@@ -370,6 +384,7 @@ def test_a_client_with_only_zenoh_and_json_reads_feedback_and_result(up: Up) -> 
     assert all("not json" not in doc for doc in out["feedback"] + out["request"])  # the request too, for logs
 
 
+@pytest.mark.process
 def test_an_aperture_goal_tells_the_aperture_reached(up: Up) -> None:
     result = zee(up, "grasp", HAND, "pinch_tight", "--elements", "index", "thumb", "--aperture", "0.03", "--json")
     assert result.returncode == 0, result.stderr
@@ -404,6 +419,7 @@ def test_grasp_goal_is_one_of_closure_or_aperture_in_code_and_schema() -> None:
     assert neither.value.code == "bad_request" and "give a closure" in neither.value.message
 
 
+@pytest.mark.process
 def test_version_and_bare_zee_print_what_a_user_looks_for() -> None:
     version = subprocess.run([sys.executable, "-m", "zee.cli", "--version"], capture_output=True, text=True, timeout=60)
     assert version.returncode == 0 and version.stdout.startswith("zee ")
@@ -411,6 +427,7 @@ def test_version_and_bare_zee_print_what_a_user_looks_for() -> None:
     assert bare.returncode == 0 and "usage: zee" in bare.stdout and "exit codes" in bare.stdout
 
 
+@pytest.mark.process
 def test_a_standby_hal_takes_over_when_the_first_stops(tmp_path: Path) -> None:
     from zee.discovery import wait_alive
     from zee.stack import Stack
@@ -434,6 +451,7 @@ def test_a_standby_hal_takes_over_when_the_first_stops(tmp_path: Path) -> None:
         assert "taking over" in (tmp_path / "standby.log").read_text()
 
 
+@pytest.mark.process
 def test_sigint_at_any_moment_of_view_start_up_stops_it(tmp_path: Path) -> None:
     env = environment(tmp_path, uuid.uuid4().hex)
     for moment in (0.5, 1.5, 3.0, 6.0):

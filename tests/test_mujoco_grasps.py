@@ -14,19 +14,19 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
+from conftest import corpus_files
 
 from schemas.messages import ErrorCode, GoalStatus, GraspGoal, HandState
 from schemas.sim import BaseMove, SimStatus, StatusRequest
 from services.hal_mujoco.build import COUPLING_ERROR_BOUND
 from services.hal_mujoco.service import sim_key
-from tests.conftest import corpus_files
 from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
 from zee.model import HandModel
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(600)]
 
 FIVE, GRIPPER = bundled()["five_finger"], bundled()["parallel_gripper"]
 POWER = {"kind": "composed", "name": "power",

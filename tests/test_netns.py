@@ -31,7 +31,7 @@ from zee.client import HandClient
 from zee.hands import bundled
 from zee.router import RouterProcess, client_env
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
 
 PORT = bus.DEFAULT_PORT  # each namespace has its own ports: the real default is free in A
 HANDS = {"left": bundled()["five_finger"], "right": bundled()["three_finger"]}

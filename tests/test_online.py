@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Iterator
 
@@ -10,9 +9,10 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from statewatch import StateWatch, positions
 
 from schemas import MultiPinchTight, PinchTight
-from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal, HandState
+from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
 from services.extractor.extract import extract
 from services.extractor.geometry import TipGeometry
 from zee import bus
@@ -21,7 +21,7 @@ from zee.hands import bundled
 from zee.model import HandModel
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]
 
 HAND = "ff"  # five_finger under another id: hand ids are the commander's, not the URDF's
 GRIPPER = "grip"  # parallel_gripper with a virtual sphere between the jaws, its HAL at GRIPPER_HZ
@@ -34,26 +34,6 @@ SPHERE = "sphere,0.02,0,0,0.1"  # between the gripper's pads, which close around
 
 def source(hand: str, files: tuple) -> str:
     return f"{hand}={files[0]},{files[1]}"
-
-
-class StateWatch:
-    """The latest HandState of a hand."""
-
-    def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.latest: HandState | None = None
-        self._event = threading.Event()
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        self.latest = state
-        self._event.set()
-
-    def positions(self) -> dict[str, float]:
-        assert self.latest is not None
-        return dict(zip(self.latest.names, self.latest.position, strict=True))
-
-    def close(self) -> None:
-        self._sub.close()
 
 
 @pytest.fixture(scope="module")
@@ -110,54 +90,45 @@ def test_pinch_by_aperture_ends_at_the_requested_tip_distance(stack: Stack, clie
                                                               catalog) -> None:
     assert stack.session is not None
     pinch = next(a for a in catalog.actions if isinstance(a, PinchTight))
-    watch = StateWatch(stack.session, HAND)
-    try:
+    with StateWatch(stack.session, HAND) as watch:
         for aperture in (0.03, 0.012):
             result = client.grasp(GraspGoal(pinch.name, pinch.elements, aperture=aperture), timeout=20)
             assert result is not None and result.status == GoalStatus.SUCCEEDED
-            time.sleep(0.05)
-            positions = watch.positions()
-            q = np.array([positions[n] for n in five.actuated])
+            now = positions(watch.fresh(10))  # where the hand is after the result, not before it
+            q = np.array([now[n] for n in five.actuated])
             tips = TipGeometry(five, exact=True)
             tips.set_configuration(q)
             assert abs(tips.distance(*pinch.elements).distance - aperture) <= 2e-3
-    finally:
-        watch.close()
 
 
 def test_preemption_keeps_the_other_joints_where_they_are(stack: Stack, client: HandClient) -> None:
-    slow = client.send(GraspGoal("trig", ["index"], closure=100.0, max_velocity=0.5))
-    time.sleep(1.5)
-    fast = client.send(GraspGoal("trig", ["middle"], closure=100.0))
+    assert stack.session is not None
+    with StateWatch(stack.session, HAND) as watch:
+        slow = client.send(GraspGoal("trig", ["index"], closure=100.0, max_velocity=0.5))
+        watch.wait(lambda s: positions(s)["index_mcp"] > 0.3, 10, "index part-way")  # 0.6 s at 0.5 rad/s
+        fast = client.send(GraspGoal("trig", ["middle"], closure=100.0))
     first = client.wait(slow, 5)
     assert first is not None and first.status == GoalStatus.PREEMPTED
     second = client.wait(fast, 10)
     assert second is not None and second.status == GoalStatus.SUCCEEDED
     held = first.positions["index_mcp"]
     assert 0.05 < held < 1.0  # stopped part-way: neither went back open nor on to closed
-    assert stack.session is not None
-    watch = StateWatch(stack.session, HAND)
-    try:
-        time.sleep(0.2)
-        assert watch.positions()["index_mcp"] == pytest.approx(held, abs=0.03)
-    finally:
-        watch.close()
+    with StateWatch(stack.session, HAND) as watch:
+        later = positions(watch.fresh(10, states=100))  # 0.2 s of the HAL's 500 Hz
+        assert later["index_mcp"] == pytest.approx(held, abs=0.03)
     client.grasp(GraspGoal("trig", ["middle"], closure=0.0), timeout=10)
 
 
 def test_cancel_stops_at_the_measured_position(stack: Stack, client: HandClient) -> None:
-    goal = client.send(GraspGoal("trig", ["ring"], closure=100.0, max_velocity=0.5))
-    time.sleep(0.5)
-    cancelled = client.cancel(goal)
-    assert cancelled.status == GoalStatus.CANCELLED
-    assert client.wait(goal, 2).status == GoalStatus.CANCELLED  # published too
     assert stack.session is not None
-    watch = StateWatch(stack.session, HAND)
-    try:
-        time.sleep(0.3)
-        assert watch.positions()["ring_mcp"] == pytest.approx(cancelled.positions["ring_mcp"], abs=0.01)
-    finally:
-        watch.close()
+    with StateWatch(stack.session, HAND) as watch:
+        goal = client.send(GraspGoal("trig", ["ring"], closure=100.0, max_velocity=0.5))
+        watch.wait(lambda s: positions(s)["ring_mcp"] > 0.1, 10, "ring moving")
+        cancelled = client.cancel(goal)
+        assert cancelled.status == GoalStatus.CANCELLED
+        assert client.wait(goal, 2).status == GoalStatus.CANCELLED  # published too
+        later = positions(watch.fresh(10, states=150))  # 0.3 s of the HAL's 500 Hz
+        assert later["ring_mcp"] == pytest.approx(cancelled.positions["ring_mcp"], abs=0.01)
     client.grasp(GraspGoal("trig", ["ring"], closure=0.0), timeout=10)
 
 
@@ -237,8 +208,10 @@ def test_service_keeps_serving_after_garbage(stack: Stack, client: HandClient) -
 
 
 def test_hal_killed_mid_goal_aborts_then_restart_recovers(stack: Stack, client: HandClient) -> None:
-    goal = client.send(GraspGoal("trig", ["index"], closure=100.0, max_velocity=0.3))
-    time.sleep(0.3)
+    assert stack.session is not None
+    with StateWatch(stack.session, HAND) as watch:
+        goal = client.send(GraspGoal("trig", ["index"], closure=100.0, max_velocity=0.3))
+        watch.wait(lambda s: positions(s)["index_mcp"] > 0.05, 10, "index moving")  # mid-goal
     killed_at = time.monotonic()
     stack.kill("hal_ff")
     result = client.wait(goal, 3)

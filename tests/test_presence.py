@@ -19,7 +19,7 @@ import pytest
 from zee import bus, fleet
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_PROCESS = 150

@@ -302,6 +302,7 @@ class StreamingHand(threading.Thread):
         self.token.undeclare()
 
 
+@pytest.mark.process
 def test_zero_loss_under_a_normal_stop(tmp_path: Path, port: int) -> None:
     """K=4 hands at 500 Hz for 3 s through a recorder process stopped with SIGINT: every state is in the log."""
     hands = [f"hand{k}" for k in range(4)]
@@ -331,6 +332,7 @@ def test_zero_loss_under_a_normal_stop(tmp_path: Path, port: int) -> None:
         assert 0 < c.latency_ms["p50"] < 50  # log_time (receive) minus stamp_ns (publish)
 
 
+@pytest.mark.process
 def test_a_hal_is_recorded_from_its_first_state(tmp_path: Path, port: int) -> None:
     """A real HAL (the HAL base, DROP publisher) started after the recorder: recorded from seq 0, no gap."""
     with ExitStack() as stack:
@@ -347,6 +349,7 @@ def test_a_hal_is_recorded_from_its_first_state(tmp_path: Path, port: int) -> No
     assert seqs[0] == 0 and seqs == list(range(len(seqs))) and len(seqs) >= n - final.lost
 
 
+@pytest.mark.process
 def test_kill_9_leaves_a_readable_log_truncated_at_the_last_flush(tmp_path: Path, port: int,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
     log = tmp_path / "crash.mcap"
@@ -397,6 +400,7 @@ def test_kill_9_leaves_a_readable_log_truncated_at_the_last_flush(tmp_path: Path
 # =========================================================================== in-process recorder
 
 
+@pytest.mark.process
 def test_garbage_is_kept_raw_on_a_marked_channel_and_recording_goes_on(
     tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]
 ) -> None:
@@ -436,6 +440,7 @@ def test_garbage_is_kept_raw_on_a_marked_channel_and_recording_goes_on(
     assert logtools.log_info([path]).garbage == expected - 3
 
 
+@pytest.mark.process
 def test_control_queryables_and_latched_history(tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     model_pub = bus.declare_latched_publisher(b, "zee/l1/model")
@@ -512,6 +517,7 @@ def check_pacing(got: list[tuple[int, int]], gaps_ms: Sequence[float], speed: fl
 GAPS_MS = [40, 40, 80, 20, 60, 40, 100, 40, 20, 40, 60, 40, 80, 40, 40, 60, 20, 40, 60, 40]
 
 
+@pytest.mark.process
 def test_replay_keeps_the_original_pacing(tmp_path: Path, pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     paced_log(tmp_path / "paced.mcap", GAPS_MS)
@@ -527,6 +533,7 @@ def test_replay_keeps_the_original_pacing(tmp_path: Path, pair: tuple[zenoh.Sess
     assert stats.skipped == (len(GAPS_MS) + 1) + 1 + 1  # the other hand, the garbage, the liveliness
 
 
+@pytest.mark.process
 def test_replay_cli_at_speed_2_halves_the_gaps(tmp_path: Path, port: int,
                                                capsys: pytest.CaptureFixture[str]) -> None:
     paced_log(tmp_path / "paced.mcap", GAPS_MS)
@@ -774,6 +781,7 @@ def test_cli_help_and_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[st
 # =========================================================================== against the dummy HAL
 
 
+@pytest.mark.process
 def test_replay_against_the_dummy_hal_reproduces_a_dummy_run(tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     """A log without goal requests (an older log): a dummy hand driven by a set-point ramp; replaying it drives a
@@ -888,6 +896,7 @@ def goals_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return log
 
 
+@pytest.mark.process
 @pytest.mark.timeout(300)  # a real session recorded, then replayed twice: a minute or more on a loaded host
 def test_against_dummy_resends_the_recorded_goals_and_compares_their_results(
     goals_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -937,6 +946,7 @@ def test_against_dummy_resends_the_recorded_goals_and_compares_their_results(
     assert all(r["matches"] for k, r in enumerate(rows) if k not in (0, 2)), rows
 
 
+@pytest.mark.process
 @pytest.mark.timeout(900)
 def test_against_dummy_gives_the_same_verdict_run_after_run(goals_log: Path) -> None:
     """The same log, replayed 10 times on a host busy with other work: every run gives each goal its recorded

@@ -25,7 +25,7 @@ from test_recorder import ROOT, RecorderProcess
 from zee import bus, logtools
 from zee.recorder import DEFAULT_QUEUE_BYTES, Empty, RecorderStatus, recorder_key
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
 
 BENCH = ROOT / "bench" / "record.py"
 PAGE = os.sysconf("SC_PAGE_SIZE")

@@ -93,6 +93,7 @@ def test_a_moved_finger_is_drawn_where_it_moved(sheets: dict[str, bytes]) -> Non
     assert np.linalg.norm(index - thumb) > 30  # pixels
 
 
+@pytest.mark.process
 def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Path) -> None:
     urdf, srdf = bundled()["three_finger"]
     first = render.render_sheet(load_hand("bundled:three_finger"), extraction("bundled:three_finger").catalog)

@@ -24,7 +24,7 @@ from zee.client import HandClient
 from zee.hands import bundled
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 
 ROOT = Path(__file__).resolve().parents[1]
 HAND = "rs"

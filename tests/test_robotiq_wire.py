@@ -139,6 +139,7 @@ def device() -> Iterator[tuple[Device, ModbusLink]]:
     dev.close()
 
 
+@pytest.mark.process
 def test_link_sends_the_documented_requests_and_decodes_the_answers(device: tuple[Device, ModbusLink]) -> None:
     dev, link = device
     dev.answers = [WRITE_ANSWER, WRITE_ANSWER, GRASPED, WRITE_ANSWER, OPENED, MOVING]
@@ -168,6 +169,7 @@ def _crc(frame: bytes) -> bytes:
     (_crc(H("09 84 02")), LinkFault.EXCEPTION),
     (None, LinkFault.TIMEOUT),
 ])
+@pytest.mark.process
 def test_bad_answers_are_typed(device: tuple[Device, ModbusLink], answer: bytes | None, code: LinkFault) -> None:
     dev, link = device
     dev.answers = [answer, GRASPED]
@@ -203,6 +205,7 @@ def _exchange(fd: int, request: bytes, timeout: float = 1.0) -> bytes:
     return data
 
 
+@pytest.mark.process
 def test_emulator_answers_the_documented_session(tmp_path: Path) -> None:
     link = tmp_path / "tty"
     with RobotiqEmulator("2f85", rtu=link, activation_s=0.3) as emulator:

@@ -119,6 +119,7 @@ def test_reference_rules_are_recorded_and_deterministic() -> None:
     assert first.rules == "reference" and first.joint_roles == {}
 
 
+@pytest.mark.process
 def test_cli_contact_tolerance_and_explain(tmp_path: Path) -> None:
     urdf, srdf = wild_files("robotiq_2f85")
     run = subprocess.run(

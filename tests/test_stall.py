@@ -82,6 +82,7 @@ def commander_log(stack: Stack) -> str:
     return (stack.log_dir / "commander.log").read_text()
 
 
+@pytest.mark.process
 def test_blocked_by_an_object_holds_it_and_opening_succeeds(stack: Stack) -> None:
     assert stack.session is not None
     with HandClient(stack.session, HELD) as client:
@@ -93,6 +94,7 @@ def test_blocked_by_an_object_holds_it_and_opening_succeeds(stack: Stack) -> Non
         assert opened is not None and opened.status == GoalStatus.SUCCEEDED, opened
 
 
+@pytest.mark.process
 def test_a_joint_frozen_without_contact_is_stalled_naming_it(stack: Stack) -> None:
     assert stack.session is not None
     with HandClient(stack.session, FROZEN) as client:
@@ -108,6 +110,7 @@ def nan_state(hand: str, names: list[str]) -> bytes:
                                    "position": [math.nan] * len(names)})
 
 
+@pytest.mark.process
 def test_nan_states_from_a_peer_change_nothing_and_are_reported_once(stack: Stack) -> None:
     assert stack.session is not None
     names = ["a_joint", "b_joint", "b_spin"]
@@ -149,6 +152,7 @@ def test_nan_states_from_a_peer_change_nothing_and_are_reported_once(stack: Stac
     assert len(reports) == 1, reports
 
 
+@pytest.mark.process
 def test_states_stopping_while_the_token_lives_end_the_goal_as_hal_stale(stack: Stack) -> None:
     """A spoofed (or hung) HAL: its token stays, its states stop."""
     assert stack.session is not None
@@ -187,6 +191,7 @@ def test_states_stopping_while_the_token_lives_end_the_goal_as_hal_stale(stack: 
         token.undeclare()
 
 
+@pytest.mark.process
 def test_a_commander_stalled_for_3_s_does_not_lose_its_hal(stack: Stack) -> None:
     assert stack.session is not None
     process = stack.services["commander"].process
@@ -202,6 +207,7 @@ def test_a_commander_stalled_for_3_s_does_not_lose_its_hal(stack: Stack) -> None
         assert client.grasp(GraspGoal("fing_flex", ["b"], closure=0.0), timeout=30).status == GoalStatus.SUCCEEDED
 
 
+@pytest.mark.process
 def test_a_restarted_commander_ends_the_goals_of_the_crashed_one(stack: Stack) -> None:
     assert stack.session is not None
     with HandClient(stack.session, HELD) as client:
@@ -224,6 +230,7 @@ def test_a_restarted_commander_ends_the_goals_of_the_crashed_one(stack: Stack) -
         assert again is not None and again.status == GoalStatus.SUCCEEDED, again
 
 
+@pytest.mark.process
 def test_a_failing_hand_is_isolated_and_its_goal_ends_with_the_reason(tmp_path: Path,
                                                                       caplog: pytest.LogCaptureFixture) -> None:
     """Defence in depth: whatever makes one hand's control step raise, the others keep their streams."""
@@ -300,6 +307,7 @@ def test_the_journal_hands_over_what_was_running(tmp_path: Path) -> None:
     assert default_path("zee", env) != default_path("zee", {**env, "ZEE_CONNECT": "tcp/127.0.0.1:2"})
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("timeout", ["-1", "nan", "inf", "0"])
 def test_a_bad_grasp_timeout_is_a_usage_error(timeout: str) -> None:
     import subprocess
@@ -311,6 +319,7 @@ def test_a_bad_grasp_timeout_is_a_usage_error(timeout: str) -> None:
     assert "Traceback" not in run.stderr
 
 
+@pytest.mark.process
 def test_a_motion_of_centuries_is_refused(stack: Stack) -> None:
     """max_velocity 5e-324 without a deadline used to give a goal that never ends."""
     assert stack.session is not None

@@ -12,7 +12,6 @@ import io
 import itertools
 import json
 import subprocess
-import threading
 import time
 import urllib.request
 from collections.abc import Iterator
@@ -22,21 +21,20 @@ from typing import Any
 
 import numpy as np
 import pytest
-import zenoh
 
 pytest.importorskip("viser", reason="zee view needs viser (pip install viser)")
 
 from PIL import Image  # after the skip: PIL and websockets come with the viewer's dependencies
+from statewatch import StateWatch
 from websockets.sync.client import connect
 
-from schemas.messages import HandState
 from services.extractor.extract import extract
 from zee import bus
 from zee.hands import bundled
 from zee.model import HandModel
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(300)  # the test itself takes ~15 s
+pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]  # the test itself takes ~15 s
 
 CHROMIUM = Path("/usr/bin/chromium")
 # Headless on a machine without GPU or network: software WebGL (SwiftShader, opted in explicitly rather than
@@ -159,37 +157,6 @@ class Browser:
                 self.process.wait(5)
 
 
-class StateWatch:
-    """The latest HandState the HAL published, straight from Zenoh."""
-
-    def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.latest: HandState | None = None
-        self._lock = threading.Lock()
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        with self._lock:
-            self.latest = state
-
-    def positions(self) -> dict[str, float]:
-        with self._lock:
-            state = self.latest
-        return {} if state is None else dict(zip(state.names, state.position, strict=True))
-
-    def wait(self, targets: dict[str, float], timeout: float, tolerance: float = 0.02) -> dict[str, float]:
-        deadline = time.monotonic() + timeout
-        positions: dict[str, float] = {}
-        while time.monotonic() < deadline:
-            positions = self.positions()
-            if positions and all(abs(positions[j] - v) <= tolerance for j, v in targets.items()):
-                return positions
-            time.sleep(0.05)
-        raise AssertionError(f"the HAL never reached {targets}; last state {positions}")
-
-    def close(self) -> None:
-        self._sub.close()
-
-
 def wait_http(url: str, timeout: float, stack: Stack) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -254,7 +221,7 @@ def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_p
         assert stack.session is not None
         watch = StateWatch(stack.session, HAND)
         try:
-            watch.wait(open_targets, 10)  # the dummy hand starts open
+            watch.reach(open_targets, 10)  # the dummy hand starts open
 
             browser.call("Page.navigate", url=url)
             browser.wait_for(f"(document.body?.innerText ?? '').includes('hand {HAND}')", 45, "the hand's panel")
@@ -278,7 +245,7 @@ def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_p
 
             browser.click_button(BUTTON)
             # Behaviour on the bus, not on the page: the dummy HAL's state reaches the action's pose.
-            watch.wait(action.targets, 20)
+            watch.reach(action.targets, 20)
             browser.wait_for("(document.body?.innerText ?? '').includes('succeeded')", 20, "the goal's result")
             time.sleep(1.0)  # a few page frames for the pose to arrive
             shot = tmp_path / "viewer.png"

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
 from services.extractor.extract import extract
-from tests.wildhands import wild_extraction, wild_files, wild_model, wild_path
 from zee import cli
 from zee.model import HandModel
 from zee.srdf import UnknownEndEffector
@@ -148,7 +148,7 @@ def test_missing_wild_corpus_path_skips() -> None:
 @pytest.mark.parametrize("name", ["schunk", "robotiq_2f_140", "robotiq_3f", "qbhand", "heri_II", "test_ee",
                                   "two_finger_mimic"])
 def test_inference_finds_the_fingertips_the_curated_srdfs_give(name: str) -> None:
-    from tests.conftest import corpus_files
+    from conftest import corpus_files
 
     urdf, srdf = corpus_files(name)
     inferred, given = HandModel(urdf), HandModel(urdf, srdf)

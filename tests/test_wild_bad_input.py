@@ -6,8 +6,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from wildhands import wild_files, wild_path
 
-from tests.wildhands import wild_files, wild_path
 from zee import cli
 from zee.errors import HandDescriptionError, UnknownReference
 from zee.handinput import HandOptions

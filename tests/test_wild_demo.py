@@ -8,10 +8,12 @@ import sys
 from pathlib import Path
 
 import pytest
+from wildhands import ROOT, wild_files, wild_model
 
-from tests.wildhands import ROOT, wild_files, wild_model
 from zee import bus
 from zee.logtools import decode, iter_log, recorded_setpoints
+
+pytestmark = pytest.mark.process
 
 HANDS = {"panda": "panda", "shadow": "shadowhand_motor", "robotiq_2f85": "robotiq_gripper",
          "allegro": "allegro_hand_right"}

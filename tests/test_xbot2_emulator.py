@@ -207,6 +207,7 @@ def test_xbot2_joint_order_rules() -> None:
 # ------------------------------------------------------------------------------------ process
 
 
+@pytest.mark.process
 def test_cli_help_and_bad_arguments(tmp_path: Path) -> None:
     out = subprocess.run(_cmd("--help"), capture_output=True, text=True, timeout=20)
     assert out.returncode == 0
@@ -219,6 +220,7 @@ def test_cli_help_and_bad_arguments(tmp_path: Path) -> None:
         assert "Traceback" not in res.stderr and "error" in res.stderr, (bad, res.stderr)
 
 
+@pytest.mark.process
 def test_tcp_services_v3b(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         assert emu.endpoints.state.startswith("tcp://127.0.0.1:")
@@ -266,6 +268,7 @@ def test_tcp_services_v3b(tmp_path: Path) -> None:
         assert client.get_health().is_healthy()  # the REP socket is still usable
 
 
+@pytest.mark.process
 def test_tcp_state_stream(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         states = []
@@ -300,6 +303,7 @@ def test_tcp_state_stream(tmp_path: Path) -> None:
         assert client.rejected_states == 0
 
 
+@pytest.mark.process
 def test_commands_move_joints_within_velocity_limits(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         i1, i2, i3 = (client.joint_index(n) for n in ("motor_finger1", "motor_finger2", "motor_finger3"))
@@ -333,6 +337,7 @@ def test_commands_move_joints_within_velocity_limits(tmp_path: Path) -> None:
         assert state.eff[limited] == pytest.approx(K_DEFAULT * 0.4, rel=0.05)
 
 
+@pytest.mark.process
 def test_blocked_motor_effort_rises(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args(), "--block", "motor_finger1=0.4") as emu, connected(emu) as client:
         i1, i2 = client.joint_index("motor_finger1"), client.joint_index("motor_finger2")
@@ -360,6 +365,7 @@ def test_blocked_motor_effort_rises(tmp_path: Path) -> None:
         assert s3.pos_joint[i1] == pytest.approx(0.4)
 
 
+@pytest.mark.process
 def test_malformed_commands_are_ignored(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         i1, i2 = client.joint_index("motor_finger1"), client.joint_index("motor_finger2")
@@ -403,6 +409,7 @@ def test_malformed_commands_are_ignored(tmp_path: Path) -> None:
         assert "command dropped" in emu.stderr()
 
 
+@pytest.mark.process
 def test_invalid_stream_prevents_timeout_quirk(tmp_path: Path) -> None:
     # §7.1 QUIRK: a cycle that receives an invalid command skips the timeout check. A 20 ms cycle
     # makes "a message in every cycle" robust against scheduling jitter of this test process.
@@ -425,6 +432,7 @@ def test_invalid_stream_prevents_timeout_quirk(tmp_path: Path) -> None:
         assert state.pos_ref[i1] == pytest.approx(state.pos_joint[i1])
 
 
+@pytest.mark.process
 def test_safety_flag_hook(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         i1, i2 = client.joint_index("motor_finger1"), client.joint_index("motor_finger2")
@@ -456,6 +464,7 @@ def test_safety_flag_hook(tmp_path: Path) -> None:
         command_applied(client, {"motor_finger2": 1.0})
 
 
+@pytest.mark.process
 def test_safety_enabled_latches_on_out_of_limit_reference(tmp_path: Path) -> None:
     with (
         emulator(tmp_path, *_tcp_args(), "--safety-enabled", stop_signal=signal.SIGINT) as emu,
@@ -471,6 +480,7 @@ def test_safety_enabled_latches_on_out_of_limit_reference(tmp_path: Path) -> Non
         assert state.pos_ref[client.joint_index("motor_thumb")] == pytest.approx(0.0)  # released
 
 
+@pytest.mark.process
 def test_ipc_v3a_timeout_release_1ms(tmp_path: Path) -> None:
     ipc_dir = tmp_path / "ipc"
     ipc_dir.mkdir()
