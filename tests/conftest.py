@@ -11,13 +11,16 @@ from __future__ import annotations
 import os
 import subprocess
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from functools import cache
 from pathlib import Path
 
+import msgspec
 import pytest
 import zenoh
+from _pytest.mark import ParameterSet
 
+from schemas import ActionCatalog
 from services.extractor.extract import Extraction, extract
 from zee import bus, credentials
 from zee.hands import bundled
@@ -119,7 +122,21 @@ def extraction(name: str, reference: bool = False) -> Extraction:
     return extract(load_hand(name), reference_rules=reference)
 
 
+def catalog(name: str, hand_id: str | None = None) -> ActionCatalog:
+    """The hand's cached extraction as a catalog of its own (a test may change it) served under ``hand_id``:
+    an id changes nothing but the catalog's ``hand``."""
+    own = msgspec.msgpack.decode(msgspec.msgpack.encode(extraction(name).catalog), type=ActionCatalog)
+    return own if hand_id is None else msgspec.structs.replace(own, hand=hand_id)
+
+
 ALL_HANDS = CORPUS_HANDS + [f"bundled:{n}" for n in bundled()]
+# Hands whose extraction alone takes seconds of CPU (the SVH ~14 s): tests that need one are in the slow tier.
+SLOW_HANDS = frozenset({"schunk", "qbhand", "heri_II", "shadow", "allegro"})
+
+
+def tiered(names: Iterable[str]) -> list[ParameterSet | str]:
+    """Hand names (corpus, ``bundled:`` or ``wild:``) as test parameters, the slow hands marked ``slow``."""
+    return [pytest.param(n, marks=pytest.mark.slow) if n.removeprefix("wild:") in SLOW_HANDS else n for n in names]
 
 
 def eventually(check: Callable[[], bool], timeout: float = 3.0, step: float = 0.01) -> bool:

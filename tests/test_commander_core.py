@@ -7,13 +7,13 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
+from conftest import catalog
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from schemas import ActionCatalog, HandInfo, PinchTight
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint, OnStall
 from services.commander.core import DEADLINE_FACTOR, DEADLINE_SLACK_S, HandController, closure_for_aperture
-from services.extractor.extract import extract
 from zee.bus import RpcError
 from zee.hands import bundled
 from zee.model import HandModel
@@ -22,7 +22,7 @@ from zee.model import HandModel
 @cache
 def five() -> tuple[HandModel, HandInfo, ActionCatalog]:
     hand = HandModel(*bundled()["five_finger"])
-    return hand, hand.info("ff"), extract(hand, "ff").catalog
+    return hand, hand.info("ff"), catalog("bundled:five_finger", "ff")
 
 
 def state(controller: HandController, positions: np.ndarray, stalled: list[str] = ()) -> HandState:  # type: ignore[assignment]

@@ -7,14 +7,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import CORPUS_HANDS, corpus_files, extraction, load_hand
+from conftest import CORPUS_HANDS, corpus_files, extraction, load_hand, tiered
 
 from zee.catalog_io import read_catalog, write_catalog
 from zee.errors import XmlSyntaxError
 from zee.model import HandModel
 
 
-@pytest.mark.parametrize("name", CORPUS_HANDS)
+@pytest.mark.parametrize("name", tiered(CORPUS_HANDS))
 def test_corpus_hand_extracts(name: str) -> None:
     result = extraction(name)
     assert result.catalog.actions, f"{name}: no action extracted"
@@ -72,6 +72,7 @@ def test_adjacent_links_are_not_collision_pairs() -> None:
         assert ja != jb and hand.model.parents[ja] != jb and hand.model.parents[jb] != ja
 
 
+@pytest.mark.slow
 def test_catalog_round_trip_is_exact(tmp_path: Path) -> None:
     catalog = extraction("schunk").catalog
     yaml_path, json_path = write_catalog(catalog, tmp_path)

@@ -10,7 +10,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
-from conftest import corpus_files
+from conftest import catalog, corpus_files, load_hand
 
 from schemas import ActionCatalog, HandInfo
 from schemas.catalog import Composed, InnerAction, TimedStep, Trig
@@ -25,13 +25,11 @@ from schemas.custom import (
 )
 from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
 from services.extractor.custom import HandActions, definitions_path, read_definitions, write_definitions
-from services.extractor.extract import extract
 from zee import bus
 from zee.actions import Resolver
 from zee.bus import RpcError
 from zee.client import HandClient
 from zee.hands import bundled
-from zee.model import HandModel
 from zee.stack import Stack
 
 pytestmark = pytest.mark.timeout(300)
@@ -39,9 +37,8 @@ pytestmark = pytest.mark.timeout(300)
 
 @cache
 def hand(name: str) -> tuple[HandInfo, ActionCatalog]:
-    files = bundled()[name] if name in bundled() else corpus_files(name)
-    model = HandModel(*files)
-    return model.info(name), extract(model, name).catalog
+    source = f"bundled:{name}" if name in bundled() else name
+    return load_hand(source).info(name), catalog(source, name)
 
 
 def trigs(catalog: ActionCatalog) -> list[InnerAction]:

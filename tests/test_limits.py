@@ -13,13 +13,12 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import eventually
+from conftest import catalog, eventually
 from handtext import SRDF, URDF, write_hand
 
 from schemas.catalog import InnerAction
 from schemas.custom import ComposedDefinition, DefinitionRequest, Described, GenericDefinition
 from services.extractor.custom import HandActions, definition_yaml, definitions_text, write_definitions
-from services.extractor.extract import extract
 from zee import bus
 from zee.bus import RpcError
 from zee.errors import BadExpression, DegenerateMesh, LimitExceeded
@@ -175,7 +174,7 @@ def test_oversized_description_files_are_refused_unread(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def five_finger() -> tuple[object, object]:
     model = HandModel(*bundled()["five_finger"])
-    return model.info("five_finger"), extract(model, "five_finger").catalog
+    return model.info("five_finger"), catalog("bundled:five_finger")
 
 
 def chained(i: int) -> ComposedDefinition:
@@ -191,6 +190,7 @@ def test_a_definition_with_too_many_inner_actions_is_refused_at_decode() -> None
         msgspec.json.decode(payload, type=DefinitionRequest)
 
 
+@pytest.mark.slow
 def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tmp_path: Path) -> None:
     info, catalog = five_finger
     actions = HandActions(info, catalog)

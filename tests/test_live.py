@@ -398,11 +398,11 @@ def test_an_aperture_goal_tells_the_aperture_reached(up: Up) -> None:
 
 def test_grasp_goal_is_one_of_closure_or_aperture_in_code_and_schema() -> None:
     import msgspec
+    from conftest import catalog
 
     from schemas.export import JSON_DIR
     from schemas.messages import GraspGoal
     from services.commander.core import HandController
-    from services.extractor.extract import extract
     from zee.bus import RpcError
     from zee.hands import bundled
     from zee.model import HandModel
@@ -413,7 +413,7 @@ def test_grasp_goal_is_one_of_closure_or_aperture_in_code_and_schema() -> None:
     rule = json.loads((JSON_DIR / "GraspGoal.schema.json").read_text())["$defs"]["GraspGoal"]["not"]
     assert set(rule["required"]) == {"closure", "aperture"}
     model = HandModel(*bundled()[HAND])
-    controller = HandController(model.info("ff"), extract(model, "ff").catalog)
+    controller = HandController(model.info("ff"), catalog("bundled:five_finger", "ff"))
     with pytest.raises(RpcError) as neither:
         controller.plan(GraspGoal("trig", ["index"]))
     assert neither.value.code == "bad_request" and "give a closure" in neither.value.message

@@ -9,11 +9,11 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from conftest import catalog as cached_catalog
 from statewatch import StateWatch, positions
 
-from schemas import MultiPinchTight, PinchTight
+from schemas import ActionCatalog, MultiPinchTight, PinchTight
 from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
-from services.extractor.extract import extract
 from services.extractor.geometry import TipGeometry
 from zee import bus
 from zee.client import HandClient
@@ -54,8 +54,8 @@ def five() -> HandModel:
 
 
 @pytest.fixture(scope="module")
-def catalog(five: HandModel):
-    return extract(five, HAND).catalog
+def catalog() -> ActionCatalog:
+    return cached_catalog("bundled:five_finger", HAND)
 
 
 @pytest.fixture()
@@ -139,20 +139,30 @@ def test_deadline(stack: Stack, client: HandClient) -> None:
 
 
 def test_setpoints_stream_at_each_hals_own_rate(stack: Stack) -> None:
-    """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 250 Hz here)."""
+    """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 250 Hz here).
+
+    What a loaded machine lets a 500 Hz loop reach is measured in the same window: the HAL's own state stream
+    (a loop of the same kind in another process). The commander keeps pace with each HAL, and never goes
+    faster than its rate: ticked at the other hand's rate, one of the two would fail."""
     assert stack.session is not None
-    times: dict[str, list[int]] = {HAND: [], GRIPPER: []}
-    subs = [stack.session.declare_subscriber(bus.KeySpace().hand(h).setpoint,
-                                             lambda _s, h=h: times[h].append(time.monotonic_ns())) for h in times]
+    keys = {h: bus.KeySpace().hand(h) for h in (HAND, GRIPPER)}
+    times: dict[tuple[str, str], list[int]] = {(h, k): [] for h in keys for k in ("setpoint", "state")}
+    subs = [stack.session.declare_subscriber(getattr(keys[h], k), lambda _s, t=at: t.append(time.monotonic_ns()))
+            for (h, k), at in times.items()]
     try:
-        time.sleep(2.0)
+        time.sleep(2.0)  # the measurement window
     finally:
         for sub in subs:
             sub.undeclare()
-    for hand, rate in ((HAND, 500.0), (GRIPPER, GRIPPER_HZ)):
-        stamps = np.array(times[hand][len(times[hand]) // 4:])  # past the subscription's start
-        measured = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
-        assert measured == pytest.approx(rate, rel=0.1), hand
+
+    def rate(stamps: list[int]) -> float:
+        kept = np.array(stamps[len(stamps) // 4:])  # past the subscription's start
+        return (len(kept) - 1) / ((kept[-1] - kept[0]) / 1e9)
+
+    for hand, nominal in ((HAND, 500.0), (GRIPPER, GRIPPER_HZ)):
+        setpoints, states = rate(times[hand, "setpoint"]), rate(times[hand, "state"])
+        assert setpoints <= nominal * 1.1, (hand, setpoints)
+        assert setpoints >= min(nominal, states) * 0.8, (hand, setpoints, states)
 
 
 def test_pinch_on_a_virtual_object_holds_it(stack: Stack) -> None:

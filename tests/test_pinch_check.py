@@ -12,7 +12,7 @@ from itertools import combinations
 import numpy as np
 import pinocchio as pin
 import pytest
-from conftest import ALL_HANDS, extraction, hand_files, load_hand
+from conftest import ALL_HANDS, extraction, hand_files, load_hand, tiered
 
 from schemas import MultiPinchTight, PinchLoose, PinchTight
 
@@ -49,7 +49,7 @@ def tip_distance_fn(name: str) -> Callable[[dict[str, float], str, str], float]:
     return distance
 
 
-@pytest.mark.parametrize("name", ALL_HANDS)
+@pytest.mark.parametrize("name", tiered(ALL_HANDS))
 def test_every_pinch_touches_or_approaches(name: str) -> None:
     actions = extraction(name).catalog.actions
     distance = tip_distance_fn(name)
@@ -72,7 +72,7 @@ def test_every_pinch_touches_or_approaches(name: str) -> None:
             assert table.aperture[0] == pytest.approx(max(action.open_distance, 0), abs=1e-6)
 
 
-@pytest.mark.parametrize("name", ALL_HANDS)
+@pytest.mark.parametrize("name", tiered(ALL_HANDS))
 def test_only_joints_moving_the_involved_tips_are_set(name: str) -> None:
     hand = load_hand(name)
     for action in extraction(name).catalog.actions:
@@ -83,9 +83,9 @@ def test_only_joints_moving_the_involved_tips_are_set(name: str) -> None:
             assert hand.joint[joint].lower <= value <= hand.joint[joint].upper
 
 
-def test_pinch_kinds_are_exclusive() -> None:
-    for name in ALL_HANDS:
-        actions = extraction(name).catalog.actions
-        tight = {tuple(a.elements) for a in actions if isinstance(a, PinchTight)}
-        loose = {tuple(a.elements) for a in actions if isinstance(a, PinchLoose)}
-        assert not tight & loose, name
+@pytest.mark.parametrize("name", tiered(ALL_HANDS))
+def test_pinch_kinds_are_exclusive(name: str) -> None:
+    actions = extraction(name).catalog.actions
+    tight = {tuple(a.elements) for a in actions if isinstance(a, PinchTight)}
+    loose = {tuple(a.elements) for a in actions if isinstance(a, PinchLoose)}
+    assert not tight & loose, name

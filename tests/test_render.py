@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, extraction, load_hand
+from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
 
 from zee import render
@@ -51,7 +51,7 @@ def sheet(name: str, cache: dict[str, bytes]) -> bytes:
     return cache[name]
 
 
-@pytest.mark.parametrize("name", HANDS)
+@pytest.mark.parametrize("name", tiered(HANDS))
 def test_every_tile_shows_the_hand_at_the_expected_size(name: str, sheets: dict[str, bytes]) -> None:
     actions = extraction(name).catalog.actions
     png = sheet(name, sheets)
@@ -108,6 +108,7 @@ def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Pa
     assert out.read_bytes() == first
 
 
+@pytest.mark.slow
 def test_mesh_hand_is_deterministic_and_decimated_within_budget(sheets: dict[str, bytes]) -> None:
     hand = load_hand("heri_II")
     meshes = render.hand_meshes(hand, render.SHEET_BUDGET)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import ALL_HANDS, corpus_files, extraction, load_hand
+from conftest import ALL_HANDS, corpus_files, extraction, load_hand, tiered
 from selfcheck import Checker
 from wildhands import wild_extraction, wild_files, wild_model
 
@@ -33,7 +33,7 @@ def _loaded(name: str) -> tuple[HandModel, ActionCatalog]:
 
 
 @pytest.mark.timeout(900)  # the SVH's meshes: ~22 actions × 21 poses × 200 pairs, slow on a loaded machine
-@pytest.mark.parametrize("name", ALL_HANDS + [f"wild:{n}" for n in WILD_HANDS])
+@pytest.mark.parametrize("name", tiered(ALL_HANDS + [f"wild:{n}" for n in WILD_HANDS]))
 def test_no_action_passes_through_the_hand(name: str) -> None:
     hand, catalog = _loaded(name)
     tolerance = catalog.contact_tolerance
@@ -50,7 +50,7 @@ def test_no_action_passes_through_the_hand(name: str) -> None:
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("name", ALL_HANDS + [f"wild:{n}" for n in WILD_HANDS])
+@pytest.mark.parametrize("name", tiered(ALL_HANDS + [f"wild:{n}" for n in WILD_HANDS]))
 def test_multi_pinch_tips_touch(name: str) -> None:
     hand, catalog = _loaded(name)
     checker = Checker(hand)
@@ -71,6 +71,7 @@ def test_multi_pinch_tips_touch(name: str) -> None:
             assert nearest <= catalog.contact_tolerance + 1e-5, f"{name} {action.elements}: {finger} {nearest}"
 
 
+@pytest.mark.slow
 def test_allegro_flexes_its_knuckles() -> None:
     hand, catalog = wild_model("allegro"), wild_extraction("allegro").catalog
     index = next(f.name for f in hand.fingers if f.fingertip == "link_3.0_tip")
@@ -81,6 +82,7 @@ def test_allegro_flexes_its_knuckles() -> None:
     assert any(n.kind == "joint_role" and n.elements == ["joint_0.0"] for n in catalog.notes)
 
 
+@pytest.mark.slow
 def test_shadow_flexes_its_knuckles() -> None:
     catalog = wild_extraction("shadow").catalog
     actions = {(a.name, tuple(a.elements)): a for a in catalog.actions}
@@ -138,7 +140,7 @@ def test_cli_contact_tolerance_and_explain(tmp_path: Path) -> None:
     assert explained.returncode == 0 and "abduction" in explained.stdout and "joint_role" in explained.stdout
 
 
-@pytest.mark.parametrize("name", ALL_HANDS)
+@pytest.mark.parametrize("name", tiered(ALL_HANDS))
 def test_mimic_followers_stay_inside_their_own_limits(name: str) -> None:
     hand = load_hand(name)
     for q in (hand.lower, hand.upper, hand.open_q, hand.closed_q):

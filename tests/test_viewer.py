@@ -24,11 +24,11 @@ import pytest
 
 pytest.importorskip("viser", reason="zee view needs viser (pip install viser)")
 
+from conftest import catalog
 from PIL import Image  # after the skip: PIL and websockets come with the viewer's dependencies
 from statewatch import StateWatch
 from websockets.sync.client import connect
 
-from services.extractor.extract import extract
 from zee import bus
 from zee.hands import bundled
 from zee.model import HandModel
@@ -204,7 +204,7 @@ def browser(chromium: Path, tmp_path: Path) -> Iterator[Browser]:
 
 def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_path: Path) -> None:
     hand = HandModel(*FIVE)
-    action = next(a for a in extract(hand, HAND).catalog.actions if (a.name, a.elements) == ACTION)
+    action = next(a for a in catalog("bundled:five_finger", HAND).actions if (a.name, a.elements) == ACTION)
     open_targets = {j: hand.joint[j].open for j in action.targets}
     http_port = bus.free_port()
     url = f"http://127.0.0.1:{http_port}/"

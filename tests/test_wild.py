@@ -6,6 +6,7 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from conftest import tiered
 from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
@@ -65,6 +66,7 @@ def test_explain_lists_the_arm_as_outside_the_hand(capsys: pytest.CaptureFixture
 # ----------------------------------------------------------------------------------------------- shadow
 
 
+@pytest.mark.slow
 def test_shadow_through_xacro_defaults_five_fingers_and_no_wrist() -> None:
     hand = wild_model("shadow")
     fingers = {f.name for f in hand.fingers}
@@ -106,6 +108,7 @@ def test_robotiq_2f85_xacro_without_srdf() -> None:
     assert set(dropped) == {"robotiq_85_left_inner_knuckle_link", "robotiq_85_right_inner_knuckle_link"}
 
 
+@pytest.mark.slow
 def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
     hand = wild_model("allegro")
     assert len(hand.fingers) == 4
@@ -119,7 +122,7 @@ def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
 # -------------------------------------------------------------------------------------------- zee srdf
 
 
-@pytest.mark.parametrize("name", ["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"])
+@pytest.mark.parametrize("name", tiered(["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"]))
 def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) -> None:
     urdf, _ = wild_files(name)
     inferred = wild_model(name) if name != "shadow" else HandModel(urdf)
@@ -135,6 +138,7 @@ def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) 
 # --------------------------------------------------------------------------------------------- hand id
 
 
+@pytest.mark.slow
 def test_the_hand_id_is_the_robot_name(capsys: pytest.CaptureFixture[str]) -> None:
     urdf, _ = wild_files("allegro")
     assert cli.main(["extract", str(urdf), "-q", "--json"]) == 0
