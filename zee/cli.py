@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import threading
 from collections import Counter
@@ -30,8 +31,9 @@ from zee.cliargs import (
     positive,
 )
 from zee.client import HandClient
-from zee.discovery import Unreachable, need, settle, wait_alive
+from zee.discovery import need, settle, wait_alive
 from zee.errors import ZeeError
+from zee.exitcodes import EXIT_CODES, EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, run_command
 from zee.handinput import HandOptions
 from zee.hands import DEFAULT_HAND, bundled
 from zee.lifecycle import AlreadyServed
@@ -43,19 +45,6 @@ if TYPE_CHECKING:
 stdout: Console = console()
 stderr: Console = console(stderr=True)
 
-# Exit codes of every command (listed in `zee --help` and the README).
-EXIT_OK = 0
-EXIT_FAILED = 1  # the command ran and the answer is no: a goal that did not succeed, a service not alive
-EXIT_USAGE = 2  # bad arguments or input, refused before anything was sent
-EXIT_REFUSED = 3  # the service answered and said no (a typed reason: unknown_action, out_of_range, ...)
-EXIT_UNREACHABLE = 4  # nothing answered: no such service on the bus, or no reply in time
-EXIT_CODES = """exit codes:
-  0  done (a goal succeeded or holds an object)
-  1  the answer is no: a goal that did not succeed, a service not alive, no such action
-  2  bad arguments or input (nothing was sent)
-  3  refused by the service, with a typed reason (unknown_action, out_of_range, exists, ...)
-  4  unreachable: nothing serves the hand on the bus (is `zee up` running?), or no reply in time
-130  interrupted (Ctrl-C)"""
 
 
 def resolve_hand(urdf: str | None, srdf: str | None) -> tuple[Path, Path | None]:
@@ -210,8 +199,8 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
-def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
-    hand, source, options = _hand_source(args)
+def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
+    hand, source, options = hand_source
     if args.sim == "mujoco":
         _check_scene(source, args.scene, options)  # a bad scene file starts nothing
     if args.record:
@@ -245,9 +234,9 @@ def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
     return hand
 
 
-def _stack(args: argparse.Namespace, stop: threading.Event | None) -> Stack:
+def _stack(args: argparse.Namespace, stop: threading.Event | None, hand: str) -> Stack:
     return Stack(embedded_port(args), log_dir=None if args.verbose else default_log_dir(), stop_event=stop,
-                 listen=list(args.listen or []), connect=list(args.connect or []))
+                 listen=list(args.listen or []), connect=list(args.connect or []), hands=[hand])
 
 
 def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
@@ -274,8 +263,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     # Signals are caught from the start: a Ctrl-C at any moment stops what has started, and only that.
     with bus.stop_on_signals() as stop:
         try:
-            with _stack(args, stop) as stack:
-                hand = _start_stack(stack, args)
+            source = _hand_source(args)
+            with _stack(args, stop, source[0]) as stack:
+                hand = _start_stack(stack, args, source)
                 stderr.print(f"up: hand [bold]{hand}[/] is ready. Try:  zee grasp {hand} trig --elements <finger> "
                              "--closure 60   (Ctrl-C stops everything)")
                 died = stack.supervise()
@@ -325,8 +315,13 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         return _print_result(result, time.monotonic() - start)
 
 
-def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
-    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open."""
+DEMO_APERTURE = 0.02  # m
+
+
+def demo_goals(catalog: ActionListing, open_gaps: dict[tuple[str, ...], float] | None = None) -> list[GraspGoal]:
+    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open.
+    The pinch goes to 20 mm, or to half its open gap (`open_gaps`: elements -> metres) where the tips open
+    less than that (LEAP's index-middle pinch opens to 10 mm)."""
     goals: list[GraspGoal] = []
     seen: set[str] = set()
     for action in catalog.actions:
@@ -334,9 +329,22 @@ def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
             seen.add(action.name)
             goals.append(GraspGoal(action.name, action.elements, closure=100.0))
             if action.kind == "pinch_tight":
-                goals.append(GraspGoal(action.name, action.elements, aperture=0.02))
+                gap = (open_gaps or {}).get(tuple(action.elements), math.inf)
+                aperture = DEMO_APERTURE if gap > DEMO_APERTURE else round(gap / 2, 4)
+                goals.append(GraspGoal(action.name, action.elements, aperture=aperture))
             goals.append(GraspGoal(action.name, action.elements, closure=0.0))
     return goals
+
+
+def _open_gaps(catalogs: Path, hand: str) -> dict[tuple[str, ...], float]:
+    """elements -> tip distance at the open pose, for the tight pinches of the catalog the extractor wrote."""
+    from zee.catalog_io import catalog_paths, read_catalog
+
+    try:
+        catalog = read_catalog(catalog_paths(catalogs, hand)[1])
+    except ZeeError:
+        return {}
+    return {tuple(a.elements): max(a.aperture.aperture) for a in catalog.actions if isinstance(a, PinchTight)}
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -345,10 +353,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.record and args.record.endswith(".mcap"):
         Path(args.record).unlink(missing_ok=True)
     try:
-        with _stack(args, None) as stack:
+        source = _hand_source(args)
+        with _stack(args, None, source[0]) as stack:
             with bus.stop_on_signals() as stop:  # start-up: a Ctrl-C stops what has started
                 stack.stop_event = stop
-                hand = _start_stack(stack, args)
+                hand = _start_stack(stack, args, source)
             stack.stop_event = None
             assert stack.session is not None
             with HandClient(stack.session, hand) as client:
@@ -356,7 +365,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 for column in ("goal", "result", "seconds"):
                     table.add_column(column)
                 failures = 0
-                goals = demo_goals(client.actions())
+                catalogs = Path(args.catalogs) if args.catalogs else default_catalog_dir()
+                goals = demo_goals(client.actions(), _open_gaps(catalogs, hand))
                 with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                               console=stderr, transient=True) as progress:
                     task = progress.add_task("grasps", total=len(goals))
@@ -381,7 +391,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except bus.PortInUse as exc:
         raise _busy(args, exc) from None
     if args.record:
-        from zee.logtools import log_info
+        from zee.log.info import log_info
 
         info = log_info([args.record])
         missing = sum(c.missing for c in info.channels.values())
@@ -471,7 +481,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own subcommands (each has `add_commands(subparsers)`).
-PLUGGED_COMMANDS = ("zee.logtools", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
+PLUGGED_COMMANDS = ("zee.log.cli", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
 
 SERVICES = {
     "extractor": ("services.extractor.service", "serve hand models and catalogs on Zenoh"),
@@ -652,12 +662,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-UNREACHABLE_CODES = (bus.ErrorCode.TIMEOUT, bus.ErrorCode.UNAVAILABLE)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
+
+    def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
             return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
         parser = build_parser()
@@ -665,23 +673,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_OK
-        run: Callable[[argparse.Namespace], int] = args.run
-        return run(args)
-    except Unreachable as exc:
-        print(f"zee: unreachable: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE
-    except (ZeeError, msgspec.ValidationError) as exc:
-        print(f"zee: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except bus.RpcError as exc:
-        unreachable = exc.code in UNREACHABLE_CODES
-        print(f"zee: {'unreachable' if unreachable else 'refused'}: {exc}", file=sys.stderr)
-        return EXIT_UNREACHABLE if unreachable else EXIT_REFUSED
-    except (TimeoutError, RuntimeError) as exc:
-        print(f"zee: {exc}", file=sys.stderr)
-        return EXIT_FAILED
-    except KeyboardInterrupt:
-        return 130
+        command: Callable[[argparse.Namespace], int] = args.run
+        return command(args)
+
+    return run_command(run)
 
 
 if __name__ == "__main__":

@@ -34,6 +34,9 @@ from schemas.messages import GoalFeedback, GoalStatus, GraspGoal, HandState
 from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
+from zee.exitcodes import run_command
+from zee.handinput import HandOptions
+from zee.keys import CATALOG, MODEL, STATE
 from zee.render import HandPoser, choose_view, kind_of
 
 # viser, pinocchio, the hand model and the client are imported where they are used, so that listing `view`
@@ -189,7 +192,7 @@ class Viewer:
     """The web page: hands from `sources` drawn in 3D, every alive hand listed and commandable."""
 
     def __init__(self, session: zenoh.Session, sources: Sequence[HandSource], host: str = "127.0.0.1",
-                 port: int = 8080, space: bus.KeySpace | None = None) -> None:
+                 port: int = 8080, space: bus.KeySpace | None = None, options: HandOptions | None = None) -> None:
         import viser
 
         self.session = session
@@ -204,12 +207,12 @@ class Viewer:
         self.scenes: dict[str, HandScene] = {}
         self.panels: dict[str, HandPanel] = {}
         self.clients: dict[str, HandClient] = {}
-        self._build_scenes(sources)
+        self._build_scenes(sources, options or HandOptions())
         self.intro = self.server.gui.add_markdown(self._intro_text(), order=0)
         self._declared: list[Any] = [
-            bus.declare_latched_messages(session, self.space, "model", HandInfo, self._on_description),
-            bus.declare_latched_messages(session, self.space, "catalog", ActionCatalog, self._on_description),
-            bus.TypedSubscriber(session, self.space.all_hands("state"), HandState, self._on_state),
+            bus.declare_latched_messages(session, self.space, MODEL, HandInfo, self._on_description),
+            bus.declare_latched_messages(session, self.space, CATALOG, ActionCatalog, self._on_description),
+            bus.TypedSubscriber(session, self.space.all_hands(STATE), HandState, self._on_state),
         ]
         self.presence = bus.PresenceWatcher(session, self.space, "hal", self._on_presence)
         self._stop = threading.Event()
@@ -222,10 +225,10 @@ class Viewer:
 
     # -------------------------------------------------------------------------------------------- setup
 
-    def _build_scenes(self, sources: Sequence[HandSource]) -> None:
+    def _build_scenes(self, sources: Sequence[HandSource], options: HandOptions) -> None:
         x = 0.0
         for source in sources:
-            hand_id, model = source.load()
+            hand_id, model = source.load(options)
             scene = HandScene(self.server, hand_id, model, x)
             scene.set_visible(False)  # until its HAL is alive
             # The next hand stands one hand width further, plus a gap.
@@ -443,7 +446,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         raise ZeeError("each --hand needs its own id")
     # Signals are caught before the slow start (web server, models): a Ctrl-C then stops right after it.
     with bus.stop_on_signals() as stop, open_session_from_args(args) as session:
-        viewer = Viewer(session, sources, args.host, args.http_port, bus.KeySpace.from_env())
+        viewer = Viewer(session, sources, args.host, args.http_port, bus.KeySpace.from_env(),
+                        HandOptions.from_args(args))
         try:
             if not stop.is_set():
                 print(f"zee view: open {viewer.url} (Ctrl-C stops)", file=sys.stderr, flush=True)
@@ -466,6 +470,7 @@ def add_commands(subparsers: Any) -> None:
                    "(repeatable)")
     p.add_argument("--host", default="127.0.0.1", help="address the page is served on (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, default=8080, help="port of the page (default 8080)")
+    HandOptions.add_arguments(p)
     add_session_arguments(p)
     p.set_defaults(run=cmd_view)
 
@@ -475,11 +480,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["view", *(sys.argv[1:] if argv is None else argv)])
     logging.basicConfig(level=logging.INFO, format="%(asctime)s viewer %(levelname)s %(message)s")
-    try:
-        return int(args.run(args))
-    except ZeeError as exc:
-        print(f"zee view: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.run(args), "zee view")
 
 
 if __name__ == "__main__":
