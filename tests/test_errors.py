@@ -36,6 +36,7 @@ CORES = [
 ]
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("module", CORES)
 def test_cores_import_without_zenoh(module: str) -> None:
     probe = f"import sys, {module}; print(sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh'))"
@@ -116,6 +117,7 @@ def _served(session: zenoh.Session, key: str) -> bool:
         return False
 
 
+@pytest.mark.process
 def test_a_handlers_zee_error_arrives_as_its_code(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
     key = bus.KeySpace().hand("h1").rpc("grasp")

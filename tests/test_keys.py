@@ -93,6 +93,7 @@ def test_bus_reexports_the_one_key_space() -> None:
     assert bus.InvalidHandId is keys.InvalidHandId and bus.RPC_NAMES is keys.RPC_NAMES
 
 
+@pytest.mark.process
 def test_the_key_space_imports_without_zenoh() -> None:
     code = "import sys, zee.keys; print('zenoh' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)

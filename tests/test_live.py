@@ -466,6 +466,7 @@ def test_sigint_at_any_moment_of_view_start_up_stops_it(tmp_path: Path) -> None:
         assert code in (0, 130, -signal.SIGINT), view.stderr.read() if view.stderr else ""
 
 
+@pytest.mark.process
 def test_ctrl_c_while_the_cli_is_still_importing_exits_130_quietly(tmp_path: Path) -> None:
     # The `zee` command's entry point (zee/__main__.py, also `python -m zee`). How long the import takes is
     # measured here, so that the interrupts land inside it whatever the machine's load.

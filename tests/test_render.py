@@ -188,6 +188,7 @@ def test_xacro_arguments_reach_the_drawn_hand(tmp_path: Path) -> None:
     assert render.main([str(xacro), *action]) == 2  # without the argument the joint is 'left_joint'
 
 
+@pytest.mark.process
 def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> None:
     from services.extractor.service import HandSource
     from zee import bus
