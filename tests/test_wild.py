@@ -6,10 +6,11 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from conftest import tiered
+from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
 from services.extractor.extract import extract
-from tests.wildhands import wild_extraction, wild_files, wild_model, wild_path
 from zee import cli
 from zee.model import HandModel
 from zee.srdf import UnknownEndEffector
@@ -96,6 +97,7 @@ def test_finger_groups_beside_an_arm_group_are_the_fingers(tmp_path: Path) -> No
 # ----------------------------------------------------------------------------------------------- shadow
 
 
+@pytest.mark.slow
 def test_shadow_through_xacro_defaults_five_fingers_and_no_wrist() -> None:
     hand = wild_model("shadow")
     fingers = {f.name for f in hand.fingers}
@@ -137,6 +139,7 @@ def test_robotiq_2f85_xacro_without_srdf() -> None:
     assert set(dropped) == {"robotiq_85_left_inner_knuckle_link", "robotiq_85_right_inner_knuckle_link"}
 
 
+@pytest.mark.slow
 def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
     hand = wild_model("allegro")
     assert len(hand.fingers) == 4
@@ -150,7 +153,7 @@ def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
 # -------------------------------------------------------------------------------------------- zee srdf
 
 
-@pytest.mark.parametrize("name", ["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"])
+@pytest.mark.parametrize("name", tiered(["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"]))
 def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) -> None:
     urdf, _ = wild_files(name)
     inferred = wild_model(name) if name != "shadow" else HandModel(urdf)
@@ -166,6 +169,7 @@ def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) 
 # --------------------------------------------------------------------------------------------- hand id
 
 
+@pytest.mark.slow
 def test_the_hand_id_is_the_robot_name(capsys: pytest.CaptureFixture[str]) -> None:
     urdf, _ = wild_files("allegro")
     assert cli.main(["extract", str(urdf), "-q", "--json"]) == 0
@@ -179,7 +183,7 @@ def test_missing_wild_corpus_path_skips() -> None:
 @pytest.mark.parametrize("name", ["schunk", "robotiq_2f_140", "robotiq_3f", "qbhand", "heri_II", "test_ee",
                                   "two_finger_mimic"])
 def test_inference_finds_the_fingertips_the_curated_srdfs_give(name: str) -> None:
-    from tests.conftest import corpus_files
+    from conftest import corpus_files
 
     urdf, srdf = corpus_files(name)
     inferred, given = HandModel(urdf), HandModel(urdf, srdf)
