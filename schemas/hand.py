@@ -8,6 +8,9 @@ import msgspec
 
 from schemas.messages import Finite
 
+JointType = Literal["revolute", "prismatic", "continuous"]
+JointKind = Literal["actuated", "mimic", "passive", "outside"]
+
 # The limits of a joint whose description gives no velocity or effort, or 0 (common in real URDFs for
 # "unknown"): the model uses these, so the commander, the HALs and the dummy's actuators all move it alike.
 DEFAULT_VELOCITY = 1.0  # rad/s or m/s
@@ -25,8 +28,8 @@ class MimicInfo(msgspec.Struct, forbid_unknown_fields=True):
 
 class JointInfo(msgspec.Struct, forbid_unknown_fields=True):
     name: str
-    type: Literal["revolute", "prismatic", "continuous"]
-    kind: Literal["actuated", "mimic", "passive", "outside"]  # outside: upstream of the palm, held open
+    type: JointType
+    kind: JointKind  # outside: upstream of the palm, held open
     lower: Finite
     upper: Finite
     velocity: Finite

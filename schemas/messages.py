@@ -21,6 +21,7 @@ import enum
 import math
 import re
 import sys
+from collections.abc import Callable
 from functools import cache
 from typing import Annotated, Any, TypeVar
 
@@ -108,7 +109,7 @@ class FaultCode(enum.StrEnum):
     SETPOINT_REJECTED = "setpoint_rejected"  # a set-point named unknown joints or another hand
 
 
-class Fault(Message, frozen=True):
+class Fault(Message, frozen=True):  # type: ignore[misc]  # msgspec allows it; mypy's dataclass rule does not
     code: FaultCodeStr
     joint: str | None = None
     message: str = ""
@@ -340,16 +341,19 @@ JSON_ENCODER = msgspec.json.Encoder()
 T = TypeVar("T")
 
 
-@cache
-def msgpack_decoder(type_: Any) -> msgspec.msgpack.Decoder[Any]:
+def _msgpack_decoder(type_: Any) -> msgspec.msgpack.Decoder[Any]:
     """The shared msgpack decoder for ``type_`` (built once per type)."""
     return msgspec.msgpack.Decoder(type_)
 
 
-@cache
-def json_decoder(type_: Any) -> msgspec.json.Decoder[Any]:
+def _json_decoder(type_: Any) -> msgspec.json.Decoder[Any]:
     """The shared JSON decoder for ``type_`` (built once per type)."""
     return msgspec.json.Decoder(type_)
+
+
+# Typed as plain callables: a cache wrapper's own signature would want every type to be Hashable.
+msgpack_decoder: Callable[[Any], msgspec.msgpack.Decoder[Any]] = cache(_msgpack_decoder)
+json_decoder: Callable[[Any], msgspec.json.Decoder[Any]] = cache(_json_decoder)
 
 
 def encode(msg: Any) -> bytes:

@@ -155,8 +155,8 @@ class Resolver:
         for joint, moved in displacement.items():
             limits = self.joints[joint]
             targets[joint] = min(max(limits.open + moved, limits.lower), limits.upper)
-        inner = [InnerAction(i.action, list(i.elements), i.weight) for i in definition.inner]
-        return Composed(definition.name, sorted(fingers), self._sorted(targets), definition.independent, inner)
+        inners = [InnerAction(i.action, list(i.elements), i.weight) for i in definition.inner]
+        return Composed(definition.name, sorted(fingers), self._sorted(targets), definition.independent, inners)
 
     def _timed(self, definition: TimedDefinition, index: ActionIndex) -> Timed:
         pose: dict[str, float] = {}

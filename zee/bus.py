@@ -704,7 +704,7 @@ def declare_latched_publisher(session: zenoh.Session, key: str) -> zenoh.ext.Adv
         encoding=MSGPACK,
         cache=zenoh.ext.CacheConfig(max_samples=1),
         publisher_detection=True,
-        sample_miss_detection=zenoh.ext.MissDetectionConfig(),
+        sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=None),
     )
 
 

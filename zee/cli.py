@@ -636,8 +636,13 @@ def build_parser() -> argparse.ArgumentParser:
         importlib.import_module(module).add_commands(sub)
 
     p = sub.add_parser("hands", help="list the bundled hand descriptions")
-    p.set_defaults(run=lambda args: (stdout.print("\n".join(f"{n}: {u}" for n, (u, _) in bundled().items())), 0)[1])
+    p.set_defaults(run=cmd_hands)
     return parser
+
+
+def cmd_hands(args: argparse.Namespace) -> int:
+    stdout.print("\n".join(f"{name}: {urdf}" for name, (urdf, _) in bundled().items()))
+    return EXIT_OK
 
 
 def main(argv: Sequence[str] | None = None) -> int:

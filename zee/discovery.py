@@ -41,7 +41,7 @@ def wait_served(session: zenoh.Session, key: str, timeout: float) -> bool:
     querier = session.declare_querier(key)
     try:
         deadline = time.monotonic() + timeout
-        while not querier.matching_status.matching:
+        while not querier.matching_status.matching:  # type: ignore[attr-defined]  # a MatchingStatus; the stub says bool
             if time.monotonic() >= deadline:
                 return False
             time.sleep(POLL_S)

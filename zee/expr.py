@@ -85,11 +85,11 @@ def _build(node: ast.expr) -> Fn:
             fn, a, b = _BINARY[type(op)], _build(left), _build(right)
             return lambda x: fn(a(x), b(x))
         case ast.UnaryOp(op=op, operand=operand) if type(op) in _UNARY:
-            fn, a = _UNARY[type(op)], _build(operand)
-            return lambda x: fn(a(x))
+            unary, a = _UNARY[type(op)], _build(operand)
+            return lambda x: unary(a(x))
         case ast.Call(func=ast.Name(id=name), args=[arg], keywords=[]) if name in _FUNCTIONS:
-            fn, a = _FUNCTIONS[name], _build(arg)
-            return lambda x: fn(a(x))
+            function, a = _FUNCTIONS[name], _build(arg)
+            return lambda x: function(a(x))
     raise ExpressionError(f"'{ast.unparse(node)}' is not allowed (only numbers, x, + - * / ^ and math functions)")
 
 

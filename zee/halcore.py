@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -293,7 +294,7 @@ class HalCore:
             effort=eff,
             faults=all_faults,
             stalled=stalled,
-            blocked_by=blocked_by,
+            blocked_by=cast(list[BlockedBy], blocked_by),  # BlockedBy values, as a HAL gives them: plain strings
             contact_force={} if sensed is None else dict(sensed.contact_force),
         )
         self.seq += 1

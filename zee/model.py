@@ -13,12 +13,22 @@ import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import coal
 import numpy as np
 import pinocchio as pin
 
-from schemas.hand import DEFAULT_EFFORT, DEFAULT_VELOCITY, FingerInfo, HandInfo, JointInfo, MimicInfo
+from schemas.hand import (
+    DEFAULT_EFFORT,
+    DEFAULT_VELOCITY,
+    FingerInfo,
+    HandInfo,
+    JointInfo,
+    JointKind,
+    JointType,
+    MimicInfo,
+)
 from zee import limits
 from zee.errors import (
     BadExpression,
@@ -93,8 +103,8 @@ class Coupling:
 @dataclass(frozen=True)
 class Joint:
     name: str
-    type: str  # revolute | prismatic | continuous
-    kind: str  # actuated | mimic | passive | outside (upstream of the palm: arm, wrist, base; held open)
+    type: JointType
+    kind: JointKind  # outside: upstream of the palm (arm, wrist, base), held open
     lower: float
     upper: float
     velocity: float
@@ -150,7 +160,7 @@ class HandModel:
         self.links = set(self.tree.links)
         self._resolve_meshes(udoc, packages)
         srdf_model: Srdf | None = None
-        if srdf_text is not None:
+        if srdf_text is not None and self.srdf_path is not None:  # read only when given
             sdoc = _parsed(srdf_text, self.srdf_path)
             srdf_model = Srdf(sdoc, self.links, {name: child for name, (_, child) in self.tree.joints.items()})
         elif end_effector is not None:
@@ -275,7 +285,7 @@ class HandModel:
     def _build_joints(
         self, doc: XmlDocument, urdf_joints: dict[str, ET.Element], srdf: Srdf | None, open_state: str
     ) -> list[Joint]:
-        mimic_tags = {n: e.find("mimic") for n, e in urdf_joints.items() if e.find("mimic") is not None}
+        mimic_tags = {n: tag for n, e in urdf_joints.items() if (tag := e.find("mimic")) is not None}
         for name, tag in mimic_tags.items():
             if tag.get("joint") not in urdf_joints:
                 raise UnknownReference(
@@ -305,7 +315,7 @@ class HandModel:
                     f"lower limit {lower} above upper limit {upper}", self.urdf_path, doc.line(element),
                     f"joint '{name}'",
                 )
-            kind = ("outside" if name in outside else "mimic" if name in mimic_tags
+            kind: JointKind = ("outside" if name in outside else "mimic" if name in mimic_tags
                     else "passive" if name in passive else "actuated")
             open_value = min(max(open_values.get(name, 0.0), lower), upper)
             velocity, effort = (_float(limit, a, doc, default=0.0) if limit is not None else 0.0
@@ -313,7 +323,7 @@ class HandModel:
             if (velocity <= 0 or effort <= 0) and kind == "actuated":
                 unset.append(name)
             raw[name] = Joint(
-                name, jtype, kind, lower, upper,
+                name, cast(JointType, jtype), kind, lower, upper,  # a URDF type: JointInfo names the three zee moves
                 velocity if velocity > 0 else DEFAULT_VELOCITY, effort if effort > 0 else DEFAULT_EFFORT,
                 _link_of(element, "parent"), _link_of(element, "child"), open_value,
             )
@@ -382,7 +392,7 @@ class HandModel:
                 j for link in reversed(chain_links[:-1])
                 if (j := self.link_parent[link][0]) in self._index and j not in outside
             )
-            fingertip, geometries = tip, ()
+            fingertip, geometries = tip, tuple[int, ...]()
             for link in chain_links[:-1]:
                 ids = self._link_geometries(link)
                 if ids:

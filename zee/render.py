@@ -49,6 +49,7 @@ from zee.exitcodes import run_command
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from matplotlib.typing import RcKeyType
 
     from schemas.catalog import AnyAction
     from zee.model import HandModel
@@ -77,7 +78,7 @@ MUTED = "#5a6472"
 AMBIENT, DIFFUSE = 0.38, 0.62
 
 # Fixed style so a user's matplotlibrc cannot change the picture (or its bytes).
-_STYLE: dict[str, Any] = {
+_STYLE: dict[RcKeyType, Any] = {
     "font.family": "DejaVu Sans",
     "savefig.facecolor": BACKGROUND,
     "figure.facecolor": BACKGROUND,
@@ -460,8 +461,9 @@ class Painter:
             t = np.concatenate(tris)
             order = np.argsort((t @ self.view.back).mean(axis=1), kind="stable")
             xy = self.view.project(t.reshape(-1, 3)).reshape(-1, 3, 2)[order]
-            ax.add_collection(PolyCollection(xy, facecolors=GHOST, edgecolors=GHOST, linewidths=0.3, zorder=0.5),
-                              autolim=False)
+            ghost = PolyCollection(xy, facecolors=GHOST, edgecolors=GHOST,  # type: ignore[arg-type]  # see below
+                                   linewidths=0.3, zorder=0.5)
+            ax.add_collection(ghost, autolim=False)
 
     def draw(self, ax: Axes, world: list[np.ndarray | None], colours: list[tuple[float, float, float]],
              frame: Frame, contacts: Sequence[Contact] = (), linewidth: float = 0.3) -> None:
@@ -490,10 +492,11 @@ class Painter:
             order = np.argsort(depth, kind="stable")  # far to near; ties keep geometry order
             xy = self.view.project(t.reshape(-1, 3)).reshape(-1, 3, 2)[order]
             colors = faces[order]
-            # An (n, 3, 2) array takes matplotlib's fast path (path codes built once); autolim off because the
-            # limits are the shared frame.
-            ax.add_collection(PolyCollection(xy, facecolors=colors, edgecolors=colors, linewidths=linewidth,
-                                             antialiaseds=True), autolim=False)
+            # An (n, 3, 2) array takes matplotlib's fast path (path codes built once; its stub wants a Sequence);
+            # autolim off because the limits are the shared frame.
+            polys = PolyCollection(xy, facecolors=colors, edgecolors=colors,  # type: ignore[arg-type]
+                                   linewidths=linewidth, antialiaseds=True)
+            ax.add_collection(polys, autolim=False)
         arrow = 0.16 * frame.size
         for c in contacts:
             p = self.view.project(np.array(c.point))

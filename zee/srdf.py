@@ -211,7 +211,8 @@ class Srdf:
             name, group = ee.get("name", ""), ee.get("group", "")
             subgroups = [s.get("name", "") for s in self.groups[group].findall("group")]
             fingers: tuple[ChainSpec, ...] = ()
-            palm, dropped = None, ()
+            palm: str | None = None
+            dropped: tuple[tuple[str, str], ...] = ()
             if subgroups:
                 fingers = tuple(self._chain_spec(s, tree) for s in subgroups)
                 how = f"its group '{group}' has {len(fingers)} finger subgroups"

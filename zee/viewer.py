@@ -21,7 +21,7 @@ import logging
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -137,7 +137,9 @@ class HandScene:
 
     def pose(self, q_act: np.ndarray | None = None, full: np.ndarray | None = None) -> bool:
         """Move the meshes; False (and nothing sent) when the hand has not moved visibly."""
-        full = self.model.full_positions(q_act) if full is None else full
+        if full is None:
+            assert q_act is not None, "pose() needs q_act or full"
+            full = self.model.full_positions(q_act)
         if self._last is not None and np.allclose(full, self._last, atol=1e-4):
             return False
         self._last = full.copy()
@@ -371,10 +373,13 @@ class Viewer:
                 for action in catalog.actions:
                     targets = ", ".join(f"{j} → {v:.3f}" for j, v in action.targets.items())
                     button = gui.add_button(action_label(action), hint=f"{kind_of(action)}: {targets}")
-                    button.on_click(lambda _event, a=action: self._spawn(self._grasp, panel, a))
+                    button.on_click(self._grasp_on_click(panel, action))
                     panel.buttons.append(button)
 
     # ------------------------------------------------------------------------------------------ goals
+
+    def _grasp_on_click(self, panel: HandPanel, action: AnyAction) -> Callable[[Any], None]:
+        return lambda _event: self._spawn(self._grasp, panel, action)
 
     def _spawn(self, target: Any, *args: Any) -> None:
         # Goals block for seconds; viser's callback pool must stay free for other clicks.

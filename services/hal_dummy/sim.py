@@ -170,7 +170,7 @@ class DummyHand:
             candidate, by = self.q.copy(), {}
             for i in np.flatnonzero(move):
                 candidate[i] += move[i]
-                new = self._new_contacts(candidate, i)
+                new = self._new_contacts(candidate, int(i))
                 if new:
                     candidate[i] = self.q[i]
                     blocked[i] = True

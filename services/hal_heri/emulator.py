@@ -158,6 +158,11 @@ class EmulatorConfig:
     cmd_timeout_s: float = COMMAND_TIMEOUT_S
 
 
+
+def _always(reply: bytes) -> Callable[[ServiceRequest, float], bytes]:
+    """A service that answers every request with the same bytes."""
+    return lambda _request, _now: reply
+
 class EmulatorCore:
     """The plugin and the hand, without sockets. Times are ``time.monotonic()`` seconds."""
 
@@ -486,7 +491,7 @@ class EmulatorCore:
 
     def _service_table(self) -> dict[str, Callable[[ServiceRequest, float], bytes]]:
         table: dict[str, Callable[[ServiceRequest, float], bytes]] = {
-            str(kind): (lambda _req, _now, reply=reply: reply) for kind, reply in self._static_replies.items()
+            str(kind): _always(reply) for kind, reply in self._static_replies.items()
         }
         table[ServiceType.SET_FILTER_FREQUENCY_HZ] = self._srv_set_filter
         table[ServiceType.HEALTH] = self._srv_health

@@ -321,10 +321,7 @@ class XBot2Client:
         rows = np.asarray(pvesd, dtype=np.float64).reshape(-1, PVESD_COLS) if len(ids) else np.zeros((0, 5))
         if rows.shape[0] != len(ids):
             raise InvalidFieldError(f"{len(ids)} joints but {rows.shape[0]} pvesd rows")
-        if isinstance(ctrl_mode, int | np.integer):
-            modes: npt.ArrayLike = np.full(len(ids), int(ctrl_mode))
-        else:
-            modes = ctrl_mode
+        modes = np.full(len(ids), int(ctrl_mode)) if isinstance(ctrl_mode, int | np.integer) else np.asarray(ctrl_mode)
         msg = CommandMessage(
             seq=self._seq,
             stamp_ns=time.monotonic_ns() if stamp_ns is None else stamp_ns,  # CLOCK_MONOTONIC (§5.2)

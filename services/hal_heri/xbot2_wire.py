@@ -889,7 +889,7 @@ def _typed(data: Mapping[str, Any], key: str, kind: type | tuple[type, ...]) -> 
         raise ServiceReplyError(f"health '{key}' is a boolean, expected {kind}")
     if not isinstance(value, kind):
         raise ServiceReplyError(f"health '{key}' is {value!r}, expected {kind}")
-    return float(value) if kind == (int, float) else value
+    return float(value) if kind == (int, float) and isinstance(value, int | float) else value
 
 
 def parse_health(data: Any) -> HealthData:
@@ -921,5 +921,5 @@ def build_command(
 ) -> CommandMessage:
     """Convenience constructor: a scalar ``ctrl_mode`` is applied to every row."""
     ids = np.atleast_1d(np.asarray(joint_ids))
-    modes = np.full(ids.shape[0], int(ctrl_mode)) if isinstance(ctrl_mode, int | np.integer) else ctrl_mode
+    modes = np.full(ids.shape[0], int(ctrl_mode)) if isinstance(ctrl_mode, int | np.integer) else np.asarray(ctrl_mode)
     return CommandMessage(seq, stamp_ns, client_session_id, ids, np.asarray(pvesd, dtype=np.float64), modes)

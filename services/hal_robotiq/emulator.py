@@ -266,10 +266,10 @@ class RobotiqEmulator:
                 with socket.socket() as s:
                     s.bind((host, 0))
                     port = s.getsockname()[1]
-            server = ModbusTcpServer(context, address=(host, port), ignore_missing_devices=True,
-                                     trace_packet=self._trace)
-            await server.serve_forever(background=True)
-            self._servers.append(server)
+            tcp = ModbusTcpServer(context, address=(host, port), ignore_missing_devices=True,
+                                  trace_packet=self._trace)
+            await tcp.serve_forever(background=True)
+            self._servers.append(tcp)
             self.tcp_port = port
         self._ready.set()
 
