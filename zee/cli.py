@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import threading
 from collections import Counter
@@ -198,8 +199,11 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
-def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
-    hand, source, options = _hand_source(args)
+EXTRACTION_TIMEOUT = 3600.0  # s, a hung extractor; a failed one is reported when it exits
+
+
+def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
+    hand, source, options = hand_source
     if args.sim == "mujoco":
         _check_scene(source, args.scene, options)  # a bad scene file starts nothing
     if args.record:
@@ -227,15 +231,19 @@ def _start_stack(stack: Stack, args: argparse.Namespace) -> str:
     logs = f"; logs in {stack.log_dir} (-v shows them here)" if stack.log_dir else ""
     stderr.print(f"starting extractor, commander and {hal} for [bold]{hand}[/] on {bus.loopback(stack.port)} "
                  f"(catalogs and custom actions in {catalogs}{logs}) ...")
+    # The first extraction of a big hand takes minutes on a busy machine: no deadline while the extractor
+    # process runs (wait_ready raises as soon as it exits), the usual one for the services after it.
+    with stderr.status(f"extracting the primitives of {hand} (once: the catalog is kept in {catalogs})"):
+        stack.wait_ready(hand, timeout=EXTRACTION_TIMEOUT, services=("extractor",))
     stack.wait_ready(hand, timeout=60)
     if args.hal == "robotiq-emulator":
         stack.wait_controllable(hand, timeout=60)  # the gripper activates first
     return hand
 
 
-def _stack(args: argparse.Namespace, stop: threading.Event | None) -> Stack:
+def _stack(args: argparse.Namespace, stop: threading.Event | None, hand: str) -> Stack:
     return Stack(embedded_port(args), log_dir=None if args.verbose else default_log_dir(), stop_event=stop,
-                 listen=list(args.listen or []), connect=list(args.connect or []))
+                 listen=list(args.listen or []), connect=list(args.connect or []), hands=[hand])
 
 
 def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
@@ -262,8 +270,9 @@ def cmd_up(args: argparse.Namespace) -> int:
     # Signals are caught from the start: a Ctrl-C at any moment stops what has started, and only that.
     with bus.stop_on_signals() as stop:
         try:
-            with _stack(args, stop) as stack:
-                hand = _start_stack(stack, args)
+            source = _hand_source(args)
+            with _stack(args, stop, source[0]) as stack:
+                hand = _start_stack(stack, args, source)
                 stderr.print(f"up: hand [bold]{hand}[/] is ready. Try:  zee grasp {hand} trig --elements <finger> "
                              "--closure 60   (Ctrl-C stops everything)")
                 died = stack.supervise()
@@ -313,8 +322,13 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         return _print_result(result, time.monotonic() - start)
 
 
-def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
-    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open."""
+DEMO_APERTURE = 0.02  # m
+
+
+def demo_goals(catalog: ActionListing, open_gaps: dict[tuple[str, ...], float] | None = None) -> list[GraspGoal]:
+    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open.
+    The pinch goes to 20 mm, or to half its open gap (`open_gaps`: elements -> metres) where the tips open
+    less than that (LEAP's index-middle pinch opens to 10 mm)."""
     goals: list[GraspGoal] = []
     seen: set[str] = set()
     for action in catalog.actions:
@@ -322,9 +336,22 @@ def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
             seen.add(action.name)
             goals.append(GraspGoal(action.name, action.elements, closure=100.0))
             if action.kind == "pinch_tight":
-                goals.append(GraspGoal(action.name, action.elements, aperture=0.02))
+                gap = (open_gaps or {}).get(tuple(action.elements), math.inf)
+                aperture = DEMO_APERTURE if gap > DEMO_APERTURE else round(gap / 2, 4)
+                goals.append(GraspGoal(action.name, action.elements, aperture=aperture))
             goals.append(GraspGoal(action.name, action.elements, closure=0.0))
     return goals
+
+
+def _open_gaps(catalogs: Path, hand: str) -> dict[tuple[str, ...], float]:
+    """elements -> tip distance at the open pose, for the tight pinches of the catalog the extractor wrote."""
+    from zee.catalog_io import catalog_paths, read_catalog
+
+    try:
+        catalog = read_catalog(catalog_paths(catalogs, hand)[1])
+    except ZeeError:
+        return {}
+    return {tuple(a.elements): max(a.aperture.aperture) for a in catalog.actions if isinstance(a, PinchTight)}
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -333,10 +360,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.record and args.record.endswith(".mcap"):
         Path(args.record).unlink(missing_ok=True)
     try:
-        with _stack(args, None) as stack:
+        source = _hand_source(args)
+        with _stack(args, None, source[0]) as stack:
             with bus.stop_on_signals() as stop:  # start-up: a Ctrl-C stops what has started
                 stack.stop_event = stop
-                hand = _start_stack(stack, args)
+                hand = _start_stack(stack, args, source)
             stack.stop_event = None
             assert stack.session is not None
             with HandClient(stack.session, hand) as client:
@@ -344,7 +372,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 for column in ("goal", "result", "seconds"):
                     table.add_column(column)
                 failures = 0
-                goals = demo_goals(client.actions())
+                catalogs = Path(args.catalogs) if args.catalogs else default_catalog_dir()
+                goals = demo_goals(client.actions(), _open_gaps(catalogs, hand))
                 with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                               console=stderr, transient=True) as progress:
                     task = progress.add_task("grasps", total=len(goals))
