@@ -4,6 +4,9 @@ The router (`zee.router --config deploy/router-acl.json5`, its own process) auth
 session with the users of the ACL's subjects, whose secrets `zee.credentials` generates for the run
 (as compose.yaml's `secrets` service does); the services use the client files it writes.
 The HAL runs in this process so its applied set-point count can be read exactly.
+
+The same roles (zee/access.py) inside `zee up`'s embedded mesh: its seed is a router, every service presents
+its role's user, and a raw zenoh process holding one role's password can do that role's operations only.
 """
 
 from __future__ import annotations
