@@ -28,7 +28,8 @@ import msgspec
 
 from schemas.catalog import ActionCatalog
 from schemas.hand import HandInfo
-from schemas.messages import KEY_CHUNK_RE, GoalFeedback, GoalResult, GraspGoal, HandState, JointSetpoint
+from schemas.messages import KEY_CHUNK_RE, ErrorCode, GoalFeedback, GoalResult, GraspGoal, HandState, JointSetpoint
+from zee.errors import ZeeError
 
 __all__ = [
     "ALIVE",
@@ -72,12 +73,15 @@ LIVELINESS_CHUNK = "@liveliness"
 RECORDER_RPCS = ("start", "stop", "status")
 
 
-class InvalidKeyChunk(ValueError):
-    """A name that must be exactly one Zenoh key chunk is not."""
+class InvalidKeyChunk(ZeeError, ValueError):
+    """A name that must be exactly one Zenoh key chunk is not (a ValueError too, as it always was)."""
+
+    code = "invalid_name"
+    reply_code = ErrorCode.BAD_REQUEST
 
 
 class InvalidHandId(InvalidKeyChunk):
-    pass
+    code = "invalid_hand_id"
 
 
 def validate_chunk(value: str, what: str = "name") -> str:
@@ -105,6 +109,13 @@ def _validate_prefix(prefix: str) -> str:
 def alive_suffix(service: str | None = None) -> str:
     """``alive/<service>``, the part of a token key after the hand; ``alive/*`` (every service) for None."""
     return f"{ALIVE}/{'*' if service is None else validate_chunk(service, 'service name')}"
+
+
+def rpc_suffix(name: str) -> str:
+    """``rpc/<name>`` for one of :data:`RPC_NAMES`, the part of a queryable's key after the hand."""
+    if name not in RPC_NAMES:
+        raise ValueError(f"unknown rpc {name!r}; expected one of {', '.join(RPC_NAMES)}")
+    return f"{RPC}/{name}"
 
 
 def _goal(goal_id: str, what: str) -> str:
@@ -155,9 +166,7 @@ class HandKeys:
         return f"{self.base}/{GOAL}/*/request"
 
     def rpc(self, name: str) -> str:
-        if name not in RPC_NAMES:
-            raise ValueError(f"unknown rpc {name!r}; expected one of {', '.join(RPC_NAMES)}")
-        return f"{self.base}/{RPC}/{name}"
+        return f"{self.base}/{rpc_suffix(name)}"
 
     def alive(self, service: str) -> str:
         return f"{self.base}/{alive_suffix(service)}"
@@ -220,6 +229,15 @@ class KeySpace:
     def all_hands(self, suffix: str = "**") -> str:
         """Pattern over every hand, e.g. ``all_hands("alive/hal")`` -> ``zee/*/alive/hal``."""
         return f"{self.base}/*/{suffix}"
+
+    def all_rpc(self, name: str) -> str:
+        """Pattern over the ``rpc/<name>`` queryable of every hand (what the commander serves)."""
+        return self.all_hands(rpc_suffix(name))
+
+    @property
+    def all_goal_results(self) -> str:
+        """Pattern over the result of every goal of every hand."""
+        return self.all_hands(f"{GOAL}/*/result")
 
     def all_alive(self, service: str | None = None) -> str:
         """Pattern over the ``service`` token of every hand (None: of every service)."""
