@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+EXIT_INTERRUPTED = 130  # zee.exitcodes.EXIT_INTERRUPTED, not imported: that import may be what is interrupted
 
 
 def main() -> int:
