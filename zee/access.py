@@ -24,6 +24,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from zee.keys import CATALOG, GOAL, HAL_INFO, MODEL, RPC, SETPOINT, SIM, HandKeys, KeySpace
+
 __all__ = [
     "COMMANDER",
     "EXTRACTOR",
@@ -58,11 +60,11 @@ def _rule(rule_id: str, messages: Sequence[str], keys: Sequence[str], flow: str 
             "key_exprs": list(keys)}
 
 
-def _hal_rules(name: str, base: str) -> list[dict[str, Any]]:
-    """The writes of the HAL of hand ``base`` (``zee/left``, or ``zee/*`` for any)."""
-    return [_rule(f"{name}-state", ["put"], [f"{base}/state"]),
-            _rule(f"{name}-info", ["declare_queryable"], [f"{base}/hal/info", f"{base}/sim/*"]),
-            _rule(f"{name}-alive", ["liveliness_token"], [f"{base}/alive/hal"])]
+def _hal_rules(name: str, hand: HandKeys) -> list[dict[str, Any]]:
+    """The writes of the HAL of one hand (or of any hand: base ``zee/*``)."""
+    return [_rule(f"{name}-state", ["put"], [hand.state]),
+            _rule(f"{name}-info", ["declare_queryable"], [hand.hal_info, f"{hand.base}/{SIM}/*"]),
+            _rule(f"{name}-alive", ["liveliness_token"], [hand.alive("hal")])]
 
 
 def access_control(hands: Sequence[str], *, root: str = "zee", owner: str | None = None,
@@ -72,29 +74,30 @@ def access_control(hands: Sequence[str], *, root: str = "zee", owner: str | None
     ``root`` is the key space's base (``zee``, or ``<prefix>/zee``); ``owner`` names a user allowed
     everything and ``any_hal`` one allowed to be the HAL of any hand (both: the embedded mesh).
     """
-    r = root
-    everything = [f"{r}/**", f"{r}/**/@adv/**", f"{r}/@recorder/**"]
+    space = KeySpace.from_base(root)
+    each = space.all_hands
+    adv = f"{space.base}/**/@adv/**"  # zenoh-ext's latched publishers' plumbing, at any depth
+    everything = [space.all, adv, space.recorder_any]
     rules = [
         # What the router sends to any session: sending is harmless, injecting is decided below.
         _rule("observe", _ALL_MESSAGES, everything, "egress"),
         # Subscribing, presence, fetching, and zenoh-ext's latched publishers' plumbing.
         _rule("read", ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "reply"],
               everything),
-        _rule("read-queries", ["query"], [f"{r}/*/model", f"{r}/*/catalog", f"{r}/*/hal/info",
-                                          f"{r}/*/goal/*/result", f"{r}/**/@adv/**", f"{r}/@recorder/status"]),
-        _rule("adv-plumbing", ["liveliness_token"], [f"{r}/**/@adv/**"]),
-        _rule("operate", ["query"], [f"{r}/*/rpc/**", f"{r}/*/sim/*", f"{r}/@recorder/**"]),
-        _rule("command", ["put"], [f"{r}/*/setpoint", f"{r}/*/goal/*/request", f"{r}/*/goal/*/feedback",
-                                   f"{r}/*/goal/*/result"]),
-        _rule("command-serve", ["declare_queryable"], [f"{r}/*/rpc/grasp", f"{r}/*/rpc/cancel", f"{r}/*/rpc/list",
-                                                       f"{r}/*/goal/*/result"]),
-        _rule("command-alive", ["liveliness_token"], [f"{r}/*/alive/commander"]),
-        _rule("extract", ["put", "declare_queryable"], [f"{r}/*/model", f"{r}/*/catalog", f"{r}/*/model/@adv/**",
-                                                        f"{r}/*/catalog/@adv/**"]),
-        _rule("extract-serve", ["declare_queryable"], [f"{r}/*/rpc/define", f"{r}/*/rpc/undefine",
-                                                       f"{r}/*/rpc/describe"]),
-        _rule("extract-alive", ["liveliness_token"], [f"{r}/*/alive/extractor"]),
-        _rule("record-serve", ["declare_queryable"], [f"{r}/@recorder/**"]),
+        _rule("read-queries", ["query"], [each(MODEL), each(CATALOG), each(HAL_INFO), space.all_goal_results, adv,
+                                          space.recorder("status")]),
+        _rule("adv-plumbing", ["liveliness_token"], [adv]),
+        _rule("operate", ["query"], [each(f"{RPC}/**"), each(f"{SIM}/*"), space.recorder_any]),
+        _rule("command", ["put"], [each(SETPOINT), *(each(f"{GOAL}/*/{what}") for what in ("request", "feedback",
+                                                                                          "result"))]),
+        _rule("command-serve", ["declare_queryable"], [*(space.all_rpc(n) for n in ("grasp", "cancel", "list")),
+                                                       space.all_goal_results]),
+        _rule("command-alive", ["liveliness_token"], [space.all_alive("commander")]),
+        _rule("extract", ["put", "declare_queryable"], [each(MODEL), each(CATALOG), each(f"{MODEL}/@adv/**"),
+                                                        each(f"{CATALOG}/@adv/**")]),
+        _rule("extract-serve", ["declare_queryable"], [space.all_rpc(n) for n in ("define", "undefine", "describe")]),
+        _rule("extract-alive", ["liveliness_token"], [space.all_alive("extractor")]),
+        _rule("record-serve", ["declare_queryable"], [space.recorder_any]),
     ]
     shared = ["observe", "read", "read-queries", "adv-plumbing"]
     roles: list[tuple[str, list[str]]] = [
@@ -106,10 +109,10 @@ def access_control(hands: Sequence[str], *, root: str = "zee", owner: str | None
     # The hand id is part of every key, so no HAL can pose as another hand.
     for hand in dict.fromkeys(h for h in hands if hal_user(h) != HAL):
         user = hal_user(hand)
-        rules += _hal_rules(user, f"{r}/{hand}")
+        rules += _hal_rules(user, space.hand(hand))
         roles.append((user, [*shared, f"{user}-state", f"{user}-info", f"{user}-alive"]))
     if any_hal is not None:
-        rules += _hal_rules(any_hal, f"{r}/*")
+        rules += _hal_rules(any_hal, HandKeys(f"{space.base}/*", "*"))
         roles.append((any_hal, [*shared, f"{any_hal}-state", f"{any_hal}-info", f"{any_hal}-alive"]))
     if owner is not None:
         anything = ["**", "**/@adv/**", "**/@recorder/**"]  # also outside the key space: replays, tools

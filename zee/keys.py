@@ -255,6 +255,11 @@ class KeySpace:
         return f"{self.base}/{RECORDER_CHUNK}/{what}"
 
     @property
+    def recorder_any(self) -> str:
+        """Pattern over every recorder queryable."""
+        return f"{self.base}/{RECORDER_CHUNK}/**"
+
+    @property
     def liveliness_topic(self) -> str:
         """``<base>/@liveliness``: the log channel of every liveliness change the recorder saw."""
         return f"{self.base}/{LIVELINESS_CHUNK}"
