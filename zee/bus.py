@@ -75,6 +75,7 @@ __all__ = [
     "JSON",
     "MSGPACK",
     "RPC_NAMES",
+    "BadSessionConfig",
     "ErrorCode",
     "ErrorReply",
     "HandKeys",
@@ -184,10 +185,16 @@ def peer_config(
     return _config("peer", listen, connect, lease_ms)
 
 
+class BadSessionConfig(ZeeError, ValueError):
+    """A session option or ``ZEE_*`` variable that cannot make a Zenoh config (a ValueError too, as it always was)."""
+
+    code = "bad_session_config"
+
+
 def client_config(connect: Sequence[str], *, lease_ms: int = DEFAULT_LEASE_MS) -> dict[str, Any]:
     """Client-mode config talking to the router(s) at ``connect``."""
     if not connect:
-        raise ValueError("a client needs at least one router endpoint to connect to")
+        raise BadSessionConfig("a client needs at least one router endpoint to connect to")
     return _config("client", (), connect, lease_ms)
 
 
@@ -253,7 +260,7 @@ def session_config(default: Mapping[str, Any] | None = None, *, env: Mapping[str
     mode = env.get(ENV_MODE)
     if mode:
         if mode not in ("peer", "client", "router"):
-            raise ValueError(f"{ENV_MODE} must be peer, client or router, not {mode!r}")
+            raise BadSessionConfig(f"{ENV_MODE} must be peer, client or router, not {mode!r}")
         conf.insert_json5("mode", json.dumps(mode))
     if env.get(ENV_CONNECT):
         conf.insert_json5("connect/endpoints", json.dumps(_split_endpoints(env[ENV_CONNECT])))

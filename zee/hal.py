@@ -35,7 +35,7 @@ import zenoh
 
 from schemas.messages import Fault, FaultCode, HalInfo, JointSetpoint
 from zee import bus
-from zee.halcore import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, HalCore, JointLimit, Reference, Sensed
+from zee.halcore import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, BadHal, HalCore, JointLimit, Reference, Sensed
 from zee.keys import HAL_INFO
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import source_of
@@ -114,7 +114,7 @@ class Hal(ABC):
         watchdog_s: float = DEFAULT_WATCHDOG_S,
     ) -> None:
         if not rate_hz > 0:
-            raise ValueError("rate_hz must be > 0")
+            raise BadHal("rate_hz must be > 0")
         self.hand = bus.validate_hand_id(hand)
         self.joints = tuple(joints)
         self.rate_hz = float(rate_hz)

@@ -11,12 +11,19 @@ from typing import cast
 import numpy as np
 
 from schemas.messages import BlockedBy, Fault, FaultCode, HandState, JointSetpoint
+from zee.errors import ZeeError
 from zee.keys import validate_hand_id
 
-__all__ = ["DEFAULT_RATE_HZ", "DEFAULT_WATCHDOG_S", "HalCore", "JointLimit", "Reference", "Sensed"]
+__all__ = ["DEFAULT_RATE_HZ", "DEFAULT_WATCHDOG_S", "BadHal", "HalCore", "JointLimit", "Reference", "Sensed"]
 
 DEFAULT_RATE_HZ = 500.0
 DEFAULT_WATCHDOG_S = 0.25  # >100 missed set-points at 500 Hz: the commander has stopped or died
+
+
+class BadHal(ZeeError, ValueError):
+    """A HAL's joints, rate or sensed values are unusable (a ValueError too, as it always was)."""
+
+    code = "bad_hal"
 
 
 @dataclass(frozen=True)
@@ -31,9 +38,9 @@ class JointLimit:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.lower) and math.isfinite(self.upper) and self.lower <= self.upper):
-            raise ValueError(f"joint {self.name!r}: need finite lower <= upper, got {self.lower}, {self.upper}")
+            raise BadHal(f"joint {self.name!r}: need finite lower <= upper, got {self.lower}, {self.upper}")
         if not (self.velocity > 0 and self.effort > 0):
-            raise ValueError(f"joint {self.name!r}: velocity and effort limits must be > 0")
+            raise BadHal(f"joint {self.name!r}: velocity and effort limits must be > 0")
 
 
 @dataclass
@@ -90,12 +97,12 @@ class HalCore:
 
     def __init__(self, hand: str, joints: Sequence[JointLimit], *, watchdog_s: float = DEFAULT_WATCHDOG_S) -> None:
         if not joints:
-            raise ValueError("a HAL needs at least one joint")
+            raise BadHal("a HAL needs at least one joint")
         self.hand = validate_hand_id(hand)
         self.joints = tuple(joints)
         self.names = tuple(j.name for j in self.joints)
         if len(set(self.names)) != len(self.names):
-            raise ValueError("joint names must be unique")
+            raise BadHal("joint names must be unique")
         self.index: Mapping[str, int] = {n: i for i, n in enumerate(self.names)}
         self.lower = np.array([j.lower for j in self.joints], dtype=float)
         self.upper = np.array([j.upper for j in self.joints], dtype=float)
@@ -237,17 +244,17 @@ class HalCore:
         n = len(self.names)
         for what, values in (("position", sensed.position), ("velocity", sensed.velocity), ("effort", sensed.effort)):
             if values is not None and len(values) != n:
-                raise ValueError(f"sense() returned {len(values)} {what} values for {n} joints")
+                raise BadHal(f"sense() returned {len(values)} {what} values for {n} joints")
         for what, values in (("positions", sensed.position), ("velocities", sensed.velocity),
                              ("efforts", sensed.effort)):
             if values is not None and not all(map(math.isfinite, values)):
                 # A dead encoder must become a fault, never a NaN reference for the motors, nor a state
                 # that every reader refuses.
-                raise ValueError(f"sense() returned non-finite {what}")
+                raise BadHal(f"sense() returned non-finite {what}")
         if not all(math.isfinite(v) for reading in sensed.extra.values() for v in reading):
-            raise ValueError("sense() returned non-finite values for extra joints")
+            raise BadHal("sense() returned non-finite values for extra joints")
         if not all(isinstance(f, Fault) for f in sensed.faults):
-            raise ValueError("sense() returned faults that are not schemas.messages.Fault")
+            raise BadHal("sense() returned faults that are not schemas.messages.Fault")
 
     def state(self, sensed: Sensed | None, stamp_ns: int, faults: Sequence[Fault] = ()) -> HandState:
         """The next HandState (seq increments) with this cycle's faults and any queued events.
