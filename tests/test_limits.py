@@ -13,13 +13,12 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import eventually
+from conftest import catalog, eventually
 from handtext import SRDF, URDF, write_hand
 
 from schemas.catalog import InnerAction
 from schemas.custom import ComposedDefinition, DefinitionRequest, Described, GenericDefinition
 from services.extractor.custom import HandActions, definition_yaml, definitions_text, write_definitions
-from services.extractor.extract import extract
 from zee import bus
 from zee.bus import RpcError
 from zee.errors import BadExpression, DegenerateMesh, LimitExceeded
@@ -72,6 +71,7 @@ def many_fingers_hand(directory: Path, fingers: int, joints_per_finger: int = 4)
                       f'<robot name="big">{"".join(groups)}</robot>')
 
 
+@pytest.mark.process
 def test_a_thousand_joint_description_is_refused_fast_and_small(tmp_path: Path) -> None:
     urdf, srdf = many_fingers_hand(tmp_path, 250)  # 1000 moving joints, 1001 links
     result = probe(urdf, srdf)
@@ -81,6 +81,7 @@ def test_a_thousand_joint_description_is_refused_fast_and_small(tmp_path: Path) 
     assert float(result["peak_mb"]) < 500
 
 
+@pytest.mark.process
 def test_a_limit_names_how_to_raise_it_and_raising_it_works(tmp_path: Path) -> None:
     urdf, srdf = many_fingers_hand(tmp_path, 3)  # 12 moving joints
     refused = probe(urdf, srdf, ZEE_MAX_MOVING_JOINTS="8")
@@ -98,6 +99,7 @@ def hand_with_mesh(directory: Path, mesh: Path) -> tuple[Path, Path]:
     return write_hand(directory, urdf, SRDF)
 
 
+@pytest.mark.process
 def test_a_huge_mesh_is_refused_before_it_is_read(tmp_path: Path) -> None:
     mesh = tmp_path / "huge.stl"
     with mesh.open("wb") as f:  # 100 MB, sparse: nothing is written but its size
@@ -124,6 +126,7 @@ def flat_stl(path: Path, triangles: int) -> None:
             f.write(struct.pack("<12fH", 0, 0, 1, x, y, 0, x + 0.01, y, 0, x, y + 0.01, 0, 0))
 
 
+@pytest.mark.process
 def test_a_flat_mesh_is_a_typed_error_not_a_crash(tmp_path: Path) -> None:
     flat_stl(tmp_path / "flat.stl", 2000)
     urdf, srdf = hand_with_mesh(tmp_path, tmp_path / "flat.stl")
@@ -171,7 +174,7 @@ def test_oversized_description_files_are_refused_unread(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def five_finger() -> tuple[object, object]:
     model = HandModel(*bundled()["five_finger"])
-    return model.info("five_finger"), extract(model, "five_finger").catalog
+    return model.info("five_finger"), catalog("bundled:five_finger")
 
 
 def chained(i: int) -> ComposedDefinition:
@@ -187,6 +190,7 @@ def test_a_definition_with_too_many_inner_actions_is_refused_at_decode() -> None
         msgspec.json.decode(payload, type=DefinitionRequest)
 
 
+@pytest.mark.slow
 def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tmp_path: Path) -> None:
     info, catalog = five_finger
     actions = HandActions(info, catalog)
@@ -245,6 +249,7 @@ def test_incremental_definitions_keep_the_whole_file_rules(five_finger) -> None:
     assert [a.name for a in actions.custom] == ["c0"]
 
 
+@pytest.mark.process
 def test_an_error_reply_quotes_a_huge_input_only_in_part(pair) -> None:
     server, client = pair
     name = "x" * (1 << 20)
