@@ -37,6 +37,7 @@ CORES = [
 
 
 @pytest.mark.process
+@pytest.mark.process  # a fresh interpreter for each
 @pytest.mark.parametrize("module", CORES)
 def test_cores_import_without_zenoh(module: str) -> None:
     probe = f"import sys, {module}; print(sorted(m for m in sys.modules if m.split('.')[0] == 'zenoh'))"
@@ -54,6 +55,7 @@ def _zee_modules() -> list[ModuleType]:
     return modules
 
 
+@pytest.mark.slow  # imports every module (MuJoCo's viewer asks glfw's version of a child process)
 def test_every_error_zee_defines_has_the_one_root() -> None:
     errors = {
         obj
@@ -117,6 +119,7 @@ def _served(session: zenoh.Session, key: str) -> bool:
         return False
 
 
+@pytest.mark.process
 @pytest.mark.process
 def test_a_handlers_zee_error_arrives_as_its_code(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     a, b = pair
