@@ -126,7 +126,7 @@ def replay_setpoints_against_dummy(
             raise LogError(f"the dummy HAL for {hand} did not come up: {e}") from None
         session = stack.session
         assert session is not None
-        subs = [
+        subs: list[bus.TypedSubscriber[Any]] = [
             bus.TypedSubscriber(session, keys.state, HandState, lambda st, _s: dummy.append(
                 (time.monotonic_ns(), dict(zip(st.names, st.position, strict=True))))),
             bus.TypedSubscriber(session, keys.setpoint, JointSetpoint, lambda _sp, _s: echoed.append(

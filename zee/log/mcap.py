@@ -46,7 +46,7 @@ class _ChunkJob(NamedTuple):
     start: int
     end: int
     messages: int
-    index: dict[int, array[int]]  # channel -> flat (log time, offset) pairs
+    message_index: dict[int, array[int]]  # channel -> flat (log time, offset) pairs
 
 
 def _swapped(values: array[int]) -> bytes:
@@ -258,7 +258,7 @@ class McapWriter:
             index_start = offset = self._offset
             index_offsets: dict[int, int] = {}
             records: list[bytes] = []
-            for channel_id, entries in job.index.items():  # Message Index records, packed in C
+            for channel_id, entries in job.message_index.items():  # Message Index records, packed in C
                 pairs = entries.tobytes() if sys.byteorder == "little" else _swapped(entries)
                 index_offsets[channel_id] = offset
                 records.append(_INDEX_HEADER.pack(Opcode.MESSAGE_INDEX, 6 + len(pairs), channel_id, len(pairs)) + pairs)

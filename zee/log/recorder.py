@@ -79,6 +79,7 @@ class Recorder:
         self.queue_bytes = queue_bytes
         self.keys = list(keys) if keys else [self.space.all]
         output = Path(output)
+        self._first_name: str | None
         if output.suffix == ".mcap":
             self.directory, self._first_name = output.parent, output.name
         else:
@@ -199,7 +200,7 @@ class Recorder:
 
     def _subscribe(self) -> None:
         session = self.session
-        declared = [session.declare_subscriber(k, self._enqueue(_SAMPLE)) for k in self.keys]
+        declared: list[Any] = [session.declare_subscriber(k, self._enqueue(_SAMPLE)) for k in self.keys]
         # Cached (latched) publishers: their history reaches a recorder that starts late.
         for suffix in (MODEL, CATALOG):
             key = self.space.all_hands(suffix)

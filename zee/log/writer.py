@@ -23,6 +23,8 @@ from zee.log.schema import LATCHED_TYPES, SEQ_TYPES, STAMP_TYPES, json_schema
 
 log = logging.getLogger("zee.recorder")
 
+Payload = bytes  # not spelled `bytes` inside LogWriter, whose `bytes` property would shadow it for type checkers
+
 
 @dataclass(frozen=True)
 class WriterOptions:
@@ -275,7 +277,7 @@ class LogWriter:
     # ------------------------------------------------------------------ writing
 
     def write_sample(
-        self, key: str, data: bytes, fmt: bus.WireFormat, recv_ns: int, source_ns: int | None = None
+        self, key: str, data: Payload, fmt: bus.WireFormat, recv_ns: int, source_ns: int | None = None
     ) -> Outcome:
         """Record one sample received at ``recv_ns`` (wall clock). Never raises on bad payloads."""
         route = self._routes.get(key) or self.route(key)
@@ -285,7 +287,7 @@ class LogWriter:
         return self.write_routed(route, data, fmt, recv_ns, source_ns)
 
     def write_routed(
-        self, route: _Route, data: bytes, fmt: bus.WireFormat, recv_ns: int, source_ns: int | None = None
+        self, route: _Route, data: Payload, fmt: bus.WireFormat, recv_ns: int, source_ns: int | None = None
     ) -> Outcome:
         """:meth:`write_sample` for a caller that already holds ``route(key)`` (the recorder's hot path)."""
         mcap = self._mcap
