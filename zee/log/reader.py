@@ -16,7 +16,7 @@ from mcap.stream_reader import StreamReader
 
 from zee.log.files import LogError, log_files
 from zee.log.layout import MCAP_MAGIC, RAW_ENCODING
-from zee.log.schema import MESSAGE_TYPES_BY_NAME
+from zee.log.schema import LATCHED_TYPES, MESSAGE_TYPES_BY_NAME
 
 RECORD_SIZE_LIMIT = 1 << 30  # a damaged length field must not make the reader allocate gigabytes
 
@@ -60,7 +60,7 @@ class LogMessage:
         return self.channel.metadata.get("zee.seq") == "true"
 
 
-_REPEATED_TYPES = frozenset({"HandInfo", "ActionCatalog"})  # latched: repeated at the start of every rotated part
+_REPEATED_TYPES = frozenset(t.__name__ for t in LATCHED_TYPES)  # latched: repeated at the start of every rotated part
 
 
 def iter_log(

@@ -19,6 +19,7 @@ from zee.keys import LIVELINESS_CHUNK
 from zee.log.files import log_files
 from zee.log.layout import RAW_ENCODING
 from zee.log.reader import FileReport, LogMessage, decode, iter_log
+from zee.log.schema import LATCHED_TYPES, STAMP_TYPES
 
 
 @dataclass
@@ -30,8 +31,8 @@ class ReplayStats:
     per_key: dict[str, int] = field(default_factory=dict)
 
 
-_STAMPED = ("HandState", "JointSetpoint", "GoalFeedback", "GoalResult")
-_LATCHED = ("HandInfo", "ActionCatalog")
+_STAMPED = frozenset(t.__name__ for t in STAMP_TYPES)
+_LATCHED = frozenset(t.__name__ for t in LATCHED_TYPES)
 
 
 class _Outlets:

@@ -12,14 +12,12 @@ import msgspec
 from schemas.catalog import ActionCatalog
 from schemas.export import schema as export_schema
 from schemas.hand import HandInfo
-from schemas.messages import GoalFeedback, GoalResult, GraspGoal, HandState, JointSetpoint
+from schemas.messages import GoalFeedback, GoalResult, HandState, JointSetpoint
 from schemas.recorder import LivelinessChange
+from zee.keys import PUBLISHED_TYPES
 
-MESSAGE_TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {
-    t.__name__: t
-    for t in (HandState, JointSetpoint, GraspGoal, GoalFeedback, GoalResult, HandInfo, ActionCatalog,
-              LivelinessChange)
-}
+# Every type published on a key of the space (zee.keys), and the recorder's own liveliness changes.
+MESSAGE_TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in (*PUBLISHED_TYPES, LivelinessChange)}
 SEQ_TYPES = (HandState, JointSetpoint)
 STAMP_TYPES = (HandState, JointSetpoint, GoalFeedback, GoalResult)
 LATCHED_TYPES = (HandInfo, ActionCatalog)
