@@ -28,7 +28,8 @@ import msgspec
 
 from schemas.catalog import ActionCatalog
 from schemas.hand import HandInfo
-from schemas.messages import KEY_CHUNK_RE, GoalFeedback, GoalResult, GraspGoal, HandState, JointSetpoint
+from schemas.messages import KEY_CHUNK_RE, ErrorCode, GoalFeedback, GoalResult, GraspGoal, HandState, JointSetpoint
+from zee.errors import ZeeError
 
 __all__ = [
     "ALIVE",
@@ -72,12 +73,15 @@ LIVELINESS_CHUNK = "@liveliness"
 RECORDER_RPCS = ("start", "stop", "status")
 
 
-class InvalidKeyChunk(ValueError):
-    """A name that must be exactly one Zenoh key chunk is not."""
+class InvalidKeyChunk(ZeeError, ValueError):
+    """A name that must be exactly one Zenoh key chunk is not (a ValueError too, as it always was)."""
+
+    code = "invalid_name"
+    reply_code = ErrorCode.BAD_REQUEST
 
 
 class InvalidHandId(InvalidKeyChunk):
-    pass
+    code = "invalid_hand_id"
 
 
 def validate_chunk(value: str, what: str = "name") -> str:
