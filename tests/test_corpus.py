@@ -7,14 +7,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import CORPUS_HANDS, corpus_files, extraction, load_hand
+from conftest import CORPUS_HANDS, corpus_files, extraction, load_hand, tiered
 
 from zee.catalog_io import read_catalog, write_catalog
 from zee.errors import XmlSyntaxError
 from zee.model import HandModel
 
 
-@pytest.mark.parametrize("name", CORPUS_HANDS)
+@pytest.mark.parametrize("name", tiered(CORPUS_HANDS))
 def test_corpus_hand_extracts(name: str) -> None:
     result = extraction(name)
     assert result.catalog.actions, f"{name}: no action extracted"
@@ -22,6 +22,7 @@ def test_corpus_hand_extracts(name: str) -> None:
     assert result.catalog.urdf_sha256 == hand.urdf_sha256
 
 
+@pytest.mark.process
 def test_malformed_heri_plugin_names_file_and_line(tmp_path: Path) -> None:
     urdf, srdf = corpus_files("heri_II_heriPlugin")
     with pytest.raises(XmlSyntaxError) as info:
@@ -71,6 +72,7 @@ def test_adjacent_links_are_not_collision_pairs() -> None:
         assert ja != jb and hand.model.parents[ja] != jb and hand.model.parents[jb] != ja
 
 
+@pytest.mark.slow
 def test_catalog_round_trip_is_exact(tmp_path: Path) -> None:
     catalog = extraction("schunk").catalog
     yaml_path, json_path = write_catalog(catalog, tmp_path)
@@ -79,6 +81,7 @@ def test_catalog_round_trip_is_exact(tmp_path: Path) -> None:
     assert "kind: pinch_tight" in yaml_path.read_text()
 
 
+@pytest.mark.process
 def test_two_runs_write_byte_identical_files(tmp_path: Path) -> None:
     urdf, srdf = corpus_files("schunk")
     outputs = []
@@ -90,6 +93,7 @@ def test_two_runs_write_byte_identical_files(tmp_path: Path) -> None:
     assert outputs[0] == outputs[1] and len(outputs[0]) == 2
 
 
+@pytest.mark.process
 def test_json_contract(tmp_path: Path) -> None:
     import json
 

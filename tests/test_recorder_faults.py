@@ -27,7 +27,7 @@ from zee import bus
 from zee.log.info import log_info
 from zee.log.recorder import DEFAULT_QUEUE_BYTES
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(120)]
 
 BENCH = ROOT / "bench" / "record.py"
 PAGE = os.sysconf("SC_PAGE_SIZE")

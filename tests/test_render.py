@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, extraction, load_hand
+from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
 
 from tests.handtext import URDF
@@ -52,7 +52,7 @@ def sheet(name: str, cache: dict[str, bytes]) -> bytes:
     return cache[name]
 
 
-@pytest.mark.parametrize("name", HANDS)
+@pytest.mark.parametrize("name", tiered(HANDS))
 def test_every_tile_shows_the_hand_at_the_expected_size(name: str, sheets: dict[str, bytes]) -> None:
     actions = extraction(name).catalog.actions
     png = sheet(name, sheets)
@@ -94,6 +94,7 @@ def test_a_moved_finger_is_drawn_where_it_moved(sheets: dict[str, bytes]) -> Non
     assert np.linalg.norm(index - thumb) > 30  # pixels
 
 
+@pytest.mark.process
 def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Path) -> None:
     urdf, srdf = bundled()["three_finger"]
     first = render.render_sheet(load_hand("bundled:three_finger"), extraction("bundled:three_finger").catalog)
@@ -108,6 +109,7 @@ def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Pa
     assert out.read_bytes() == first
 
 
+@pytest.mark.slow
 def test_mesh_hand_is_deterministic_and_decimated_within_budget(sheets: dict[str, bytes]) -> None:
     hand = load_hand("heri_II")
     meshes = render.hand_meshes(hand, render.SHEET_BUDGET)
@@ -186,6 +188,7 @@ def test_xacro_arguments_reach_the_drawn_hand(tmp_path: Path) -> None:
     assert render.main([str(xacro), *action]) == 2  # without the argument the joint is 'left_joint'
 
 
+@pytest.mark.process
 def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> None:
     from services.extractor.service import HandSource
     from zee import bus
