@@ -42,7 +42,7 @@ class Watch:
         self.last_state: float | None = None
         self.gaps: list[float] = []  # silences longer than 0.1 s
         keys = bus.KeySpace().hand(HAND)
-        self._subs = [session.liveliness().declare_subscriber(f"{keys.base}/alive/*", self._on_token),
+        self._subs = [session.liveliness().declare_subscriber(keys.alive_any, self._on_token),
                       session.declare_subscriber(keys.state, self._on_state)]
 
     def _on_token(self, sample: zenoh.Sample) -> None:
