@@ -131,9 +131,6 @@ def test_the_scan_finds_a_spelled_key(tmp_path: Path) -> None:
 # Files left out, with the reason.
 _NOT_SCANNED = {
     "zee/keys.py": "the one place keys are built",
-    # The ACL roles (#18) spell key-expression patterns per role; test_acl holds them equal to
-    # deploy/router-acl.json5. Building them from zee.keys is still to do.
-    "zee/access.py": "ACL patterns, not yet built from zee.keys",
 }
 
 
