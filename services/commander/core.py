@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -51,16 +52,20 @@ PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance /
 DEADLINE_FACTOR = 2.0
 DEADLINE_SLACK_S = 5.0
 SUCCESS = (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
+# What most states say (shared, so that taking a state allocates nothing for them):
+NOTHING_STALLED: frozenset[str] = frozenset()
+NOT_SAID: Mapping[str, BlockedBy] = MappingProxyType({})
 
 
-def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def clamp(values: np.ndarray, lower: np.ndarray | float, upper: np.ndarray | float) -> np.ndarray:
     """``values`` limited to [lower, upper], as a new array (two ufuncs: cheaper than np.clip on small arrays)."""
     return np.minimum(np.maximum(values, lower), upper)
 
 
-def minimum_jerk(tau: np.ndarray) -> np.ndarray:
-    """The minimum-jerk profile at ``tau`` (clipped to [0, 1]), one value per hand."""
-    tau = np.clip(tau, 0.0, 1.0)
+def minimum_jerk(now: float, since: np.ndarray, pace: np.ndarray) -> np.ndarray:
+    """How far along its minimum-jerk path (0 → 1) each motion begun at ``since`` is at ``now``
+    (``pace``: 1 / its duration)."""
+    tau = clamp((now - since) * pace, 0.0, 1.0)
     return tau * tau * tau * (10.0 + tau * (6.0 * tau - 15.0))
 
 
@@ -138,6 +143,11 @@ class Motion:
     duration: float  # planned, s
 
     @property
+    def pace(self) -> float:
+        """1 / duration. (A motion planned for no time has no distance to go: any pace takes it there.)"""
+        return 1.0 / max(self.duration, 1e-9)
+
+    @property
     def span(self) -> float:
         return float(np.abs(self.delta).sum())
 
@@ -202,8 +212,8 @@ class HandController:
         self.measured: np.ndarray | None = None
         self.measured_at = -math.inf  # when `measured` arrived (the caller's clock)
         self._effort: list[float] = []  # the latest state's efforts, in the HAL's order
-        self.stalled: set[str] = set()
-        self._blocked_by: dict[str, BlockedBy] = {}  # what blocks each stalled joint, when the HAL says
+        self.stalled: frozenset[str] = NOTHING_STALLED
+        self._blocked_by: Mapping[str, BlockedBy] = NOT_SAID  # what blocks each stalled joint, when the HAL says
         # +1 / -1: the way each joint closes (from its open value towards its closed bound)
         self.closing = np.sign(np.array([joints[n].closed - joints[n].open for n in self.names]))
         self.fatal: Fault | None = None  # the first fatal fault of the latest state
@@ -212,6 +222,7 @@ class HandController:
         self._order = np.zeros(0, dtype=np.intp)
         self._in_order = False
         self.goal: Goal | None = None
+        self._stepper: Stepper | None = None  # for step(): its motion, stacked once
         self.seq = 0
         self._goal_count = 0
 
@@ -355,8 +366,8 @@ class HandController:
         position = np.array(state.position, dtype=float)
         self.measured = position if self._in_order else position[self._order]
         self._effort = state.effort if len(state.effort) == len(self._state_names) else []
-        self.stalled = set(state.stalled) if state.stalled else set()
-        self._blocked_by = dict(zip(state.stalled, state.blocked_by, strict=True)) if state.blocked_by else {}
+        self.stalled = frozenset(state.stalled) if state.stalled else NOTHING_STALLED
+        self._blocked_by = dict(zip(state.stalled, state.blocked_by, strict=True)) if state.blocked_by else NOT_SAID
         self.fatal = next((f for f in state.faults if f.fatal), None) if state.faults else None
         self.measured_at = now
         self._fresh = True
@@ -370,7 +381,8 @@ class HandController:
         holds every verdict for this tick (the caller knows its set-points may not be arriving).
         (A `Stepper` steps many hands this way at once.)
         """
-        tick = Stepper().step([self], now, judge)[0]
+        self._stepper = self._stepper or Stepper()
+        tick = self._stepper.step([self], now, judge)[0]
         if isinstance(tick, Exception):
             raise tick
         return tick
@@ -480,8 +492,8 @@ class HandController:
         if goal is not None and goal.stage == "moving":
             motion = goal.motion
             assert motion is not None
-            tau = np.array(1.0 if motion.duration <= 0 else (now - motion.since) / motion.duration)
-            np.copyto(self.reference, motion.start + minimum_jerk(tau) * motion.delta, where=motion.moving)
+            fraction = minimum_jerk(now, np.array(motion.since), np.array(motion.pace))
+            self.reference[:] = np.where(motion.moving, motion.start + fraction * motion.delta, self.reference)
         return self._setpoint_message(self.reference.tolist())
 
     def _setpoint_message(self, position: list[float]) -> JointSetpoint:
@@ -663,7 +675,7 @@ class MotionStack:
             self.tolerance = np.array([m.tolerance for m in motions])
             self.moving = np.array([m.moving for m in motions])
             self.since = np.array([m.since for m in motions])
-            self.duration = np.array([m.duration for m in motions])
+            self.pace = np.array([m.pace for m in motions])
         return self
 
 
@@ -715,12 +727,11 @@ class Stepper:
         motions = [goal.motion for goal in goals if goal is not None]
         assert len(motions) == len(hands)
         rows = stack.of(motions)  # type: ignore[arg-type]
-        tau = np.divide(now - rows.since, rows.duration, out=np.ones(len(hands)), where=rows.duration > 0)
-        reference = np.array([controller.reference for _, controller, _ in hands])
-        np.copyto(reference, rows.start + minimum_jerk(tau)[:, None] * rows.delta, where=rows.moving)
+        reference = np.where(rows.moving, rows.start + minimum_jerk(now, rows.since, rows.pace)[:, None] * rows.delta,
+                             [controller.reference for _, controller, _ in hands])
         error = np.abs(rows.target - np.array([controller.measured for _, controller, _ in hands]))
-        within = (error <= rows.tolerance).all(axis=1).tolist()
-        total = np.where(rows.moving, error, 0.0).sum(axis=1).tolist()
+        within = np.logical_and.reduce(error <= rows.tolerance, axis=1).tolist()
+        total = np.add.reduce(np.where(rows.moving, error, 0.0), axis=1).tolist()
         positions = reference.tolist()
         ticks: list[Tick | Exception] = []
         for k, (_, controller, fresh) in enumerate(hands):
