@@ -16,7 +16,11 @@ machine and Zenoh give before any commander work. The commander runs its control
 For N in the same series the floor is ramped too, with the same criterion: ``floor_hands`` is the largest N it
 holds (``floor_capped`` when it held the whole series), ``hands_vs_floor`` the commander's share of it.
 
-Last line: one JSON object with hands, rate_hz, p99_jitter_us, dropped, the floor's figures, both series and how
+The CPU time of the commander's process (and of the floor's) per hand and tick is measured over each window too
+(``cpu_us_per_hand_tick``): unlike jitter, it hardly depends on what else the machine runs.
+
+Last line: one JSON object with hands, rate_hz, p99_jitter_us, dropped, the floor's figures, CPU per hand and tick
+(cpu_us_per_hand_tick, floor_cpu_us_per_hand_tick, cpu_vs_floor, at the commander's N), both series and how
 loaded the machine was (cpus, loadavg_start, loadavg_end: figures on a busy machine are indicative only).
 Usage: python bench/fleet.py [--rate 500] [--seconds 3] [--series 16,32,48,64,80,96] [--rt-priority 10]
 """
@@ -154,11 +158,23 @@ def stats_key(group: list[str]) -> str:
     return f"bench/fleet/stats/{group_of(group[0])}"
 
 
-def collect(session: zenoh.Session, groups: list[list[str]], rate: float, seconds: float) -> dict[str, float]:
-    """Discard what the hosts measured so far, wait `seconds`, then fetch and summarise their figures."""
+def cpu_seconds(pid: int) -> float:
+    """CPU time the process has used so far, all its threads (Zenoh's included), user and system."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def collect(session: zenoh.Session, groups: list[list[str]], rate: float, seconds: float,
+            driver: int) -> dict[str, float]:
+    """Discard what the hosts measured so far, wait `seconds`, then fetch and summarise their figures.
+
+    ``driver``: the pid of the process in the commander's place, whose CPU time per hand and tick is measured
+    over the window: a cost that, unlike jitter, hardly depends on what else the machine runs."""
     for group in groups:
         list(session.get(stats_key(group), timeout=5))
+    cpu, start = cpu_seconds(driver), time.monotonic()
     time.sleep(seconds)
+    cpu_us = (cpu_seconds(driver) - cpu) / (sum(len(g) for g in groups) * rate * (time.monotonic() - start)) * 1e6
     periods: list[np.ndarray] = []
     latencies: list[np.ndarray] = []
     dropped = received = 0
@@ -179,7 +195,7 @@ def collect(session: zenoh.Session, groups: list[list[str]], rate: float, second
     return {"hands": n, "p99_jitter_us": round(float(np.percentile(jitter, 99)), 1), "dropped": dropped,
             "received_fraction": round(received / (n * rate * seconds), 3),
             "latency_p50_us": round(float(np.percentile(latency, 50)), 1),
-            "latency_p99_us": round(float(np.percentile(latency, 99)), 1)}
+            "latency_p99_us": round(float(np.percentile(latency, 99)), 1), "cpu_us_per_hand_tick": round(cpu_us, 2)}
 
 
 def measure(n: int, rate: float, seconds: float, rt_priority: int, floor: bool = False) -> dict[str, float]:
@@ -193,14 +209,15 @@ def measure(n: int, rate: float, seconds: float, rt_priority: int, floor: bool =
         for k, group in enumerate(groups):
             stack.add(f"host{k}", "bench.fleet", ["--role", "host", "--rate", str(rate), *group])
         if floor:
-            stack.add("floor", "bench.fleet", ["--role", "floor", "--rate", str(rate),
+            driver = stack.add("floor", "bench.fleet", ["--role", "floor", "--rate", str(rate),
                                                "--rt-priority", str(rt_priority), *hands])
             for h in hands:
                 stack.wait_ready(h, 60, services=("hal",))
             time.sleep(1.5)
-            return collect(stack.session, groups, rate, seconds)
+            assert driver.process is not None
+            return collect(stack.session, groups, rate, seconds, driver.process.pid)
         stack.extractor(*(f"{h}={gripper[0]},{gripper[1]}" for h in hands), catalogs=log_dir / "catalogs")
-        stack.commander(rt_priority=rt_priority)
+        commander = stack.commander(rt_priority=rt_priority)
         for h in hands:
             stack.wait_ready(h, 120)
         session = stack.session
@@ -210,7 +227,8 @@ def measure(n: int, rate: float, seconds: float, rt_priority: int, floor: bool =
             with HandClient(session, h) as client:
                 client.send(GraspGoal("single_joint_multiple_tips_2", [JOINT], closure=100.0, max_velocity=0.05))
         time.sleep(0.5)
-        return collect(session, groups, rate, seconds)
+        assert commander.process is not None
+        return collect(session, groups, rate, seconds, commander.process.pid)
 
 
 def passes(row: dict[str, float]) -> bool:
@@ -220,7 +238,8 @@ def passes(row: dict[str, float]) -> bool:
 def report(what: str, row: dict[str, float], rate: float) -> None:
     print(f"{what}: {row['hands']:4d} hands at {rate:.0f} Hz: p99 jitter {row['p99_jitter_us']:7.1f} µs, dropped "
           f"{row['dropped']}, received {row['received_fraction']:.3f}, latency p50/p99 {row['latency_p50_us']:.0f}/"
-          f"{row['latency_p99_us']:.0f} µs {'ok' if passes(row) else 'FAIL'}", file=sys.stderr)
+          f"{row['latency_p99_us']:.0f} µs, CPU {row['cpu_us_per_hand_tick']:.1f} µs/hand/tick "
+          f"{'ok' if passes(row) else 'FAIL'}", file=sys.stderr)
 
 
 def main() -> int:
@@ -276,6 +295,11 @@ def main() -> int:
                       "floor_p99_jitter_us": at_best["p99_jitter_us"], "floor_dropped": at_best["dropped"],
                       "floor_capped": bool(floor_passing) and floor_hands == series[-1],  # passed the whole series
                       "hands_vs_floor": round(hands / floor_hands, 3) if floor_hands else None,
+                      # CPU time of the commander's process (and of the floor's) per hand and tick, at that N:
+                      "cpu_us_per_hand_tick": best["cpu_us_per_hand_tick"],
+                      "floor_cpu_us_per_hand_tick": at_best["cpu_us_per_hand_tick"],
+                      "cpu_vs_floor": round(best["cpu_us_per_hand_tick"] / at_best["cpu_us_per_hand_tick"], 2)
+                      if at_best["cpu_us_per_hand_tick"] > 0 else None,
                       "series": results, "floor_series": floor_rows, **load.report()}))
     return 0
 

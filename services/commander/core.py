@@ -170,6 +170,9 @@ class Goal:
     deadline: float = math.inf  # seconds from acceptance: the request's, or derived from the planned motion
     default_deadline: bool = False  # the request gave none
     last_feedback_at: float = -math.inf
+    # The set-points' max_effort and max_velocity (shared by them, never changed), for phase `limits_of`:
+    limits: tuple[list[float] | None, list[float] | None] = (None, None)
+    limits_of: int = -1
 
     @property
     def phase(self) -> Phase:
@@ -499,16 +502,19 @@ class HandController:
     def _setpoint_message(self, position: list[float]) -> JointSetpoint:
         """The set-point of ``position`` (the reference), with the running goal's limits."""
         goal = self.goal
-        max_effort = max_velocity = None
-        if goal is not None and goal.request.max_effort is not None:
-            limit = self.effort.copy()
-            limit[goal.phase.index] = np.minimum(limit[goal.phase.index], goal.request.max_effort)
-            max_effort = limit.tolist()
-        if goal is not None and goal.request.max_velocity is not None:
-            max_velocity = np.minimum(self.velocity, goal.request.max_velocity).tolist()
         self.seq += 1
-        return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position,
-                           goal.goal_id if goal else None, None, max_effort, max_velocity)
+        if goal is None:
+            return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position)
+        if goal.limits_of != goal.index:  # the same for every set-point of a phase: made once
+            request, joints, max_effort = goal.request, goal.phase.index, None
+            if request.max_effort is not None:
+                limit = self.effort.copy()
+                limit[joints] = np.minimum(limit[joints], request.max_effort)
+                max_effort = limit.tolist()
+            max_velocity = (np.minimum(self.velocity, request.max_velocity).tolist()
+                            if request.max_velocity is not None else None)
+            goal.limits, goal.limits_of = (max_effort, max_velocity), goal.index
+        return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position, goal.goal_id, None, *goal.limits)
 
     def _hold_measured(self, phase: Phase) -> None:
         """Set the reference of the phase's joints to where they are (inside the limits)."""
@@ -693,7 +699,7 @@ class Stepper:
 
     def step(self, controllers: Sequence[HandController], now: float, judge: bool = True) -> list[Tick | Exception]:
         ticks: list[Tick | Exception | None] = []
-        moving: dict[int, list[tuple[int, HandController, bool]]] = {}
+        moving: dict[int, tuple[list[int], list[HandController], list[bool]]] = {}  # by number of joints
         for k, controller in enumerate(controllers):
             tick: Tick | Exception | None
             try:
@@ -702,45 +708,54 @@ class Stepper:
                 tick, fresh = e, False
             ticks.append(tick)
             if tick is None:
-                moving.setdefault(len(controller.names), []).append((k, controller, fresh))
-        for width, hands in moving.items():
+                places, hands, judged = moving.setdefault(len(controller.names), ([], [], []))
+                places.append(k)
+                hands.append(controller)
+                judged.append(fresh)
+        for width, (places, hands, judged) in moving.items():
             done: list[Tick | Exception]
             try:
-                done = self._move(hands, now, self._stacks.setdefault(width, MotionStack()))
+                done = self._move(hands, judged, now, self._stacks.setdefault(width, MotionStack()))
             except Exception:  # one hand's rows broke the batch: step each on its own, to tell which
-                done = [self._move_one(hand, now) for hand in hands]
-            for (k, _, _), tick in zip(hands, done, strict=True):
+                done = [self._move_one(hand, fresh, now) for hand, fresh in zip(hands, judged, strict=True)]
+            for k, tick in zip(places, done, strict=True):
                 ticks[k] = tick
         return [t if t is not None else Tick() for t in ticks]
 
     @classmethod
-    def _move_one(cls, hand: tuple[int, HandController, bool], now: float) -> Tick | Exception:
+    def _move_one(cls, controller: HandController, fresh: bool, now: float) -> Tick | Exception:
         try:
-            return cls._move([hand], now, MotionStack())[0]
+            return cls._move([controller], [fresh], now, MotionStack())[0]
         except Exception as e:
             return e
 
     @staticmethod
-    def _move(hands: list[tuple[int, HandController, bool]], now: float, stack: MotionStack) -> list[Tick | Exception]:
-        """The ticks of hands whose goals are moving (none past its deadline)."""
-        goals = [controller.goal for _, controller, _ in hands]
-        motions = [goal.motion for goal in goals if goal is not None]
-        assert len(motions) == len(hands)
-        rows = stack.of(motions)  # type: ignore[arg-type]
+    def _move(controllers: list[HandController], fresh: list[bool], now: float,
+              stack: MotionStack) -> list[Tick | Exception]:
+        """The ticks of hands whose goals are moving (none past its deadline); ``fresh``: whose states to judge."""
+        goals, motions, references, measured = [], [], [], []
+        for controller in controllers:
+            goal = controller.goal
+            assert goal is not None and goal.motion is not None
+            assert controller.reference is not None and controller.measured is not None
+            goals.append(goal)
+            motions.append(goal.motion)
+            references.append(controller.reference)
+            measured.append(controller.measured)
+        rows = stack.of(motions)
         reference = np.where(rows.moving, rows.start + minimum_jerk(now, rows.since, rows.pace)[:, None] * rows.delta,
-                             [controller.reference for _, controller, _ in hands])
-        error = np.abs(rows.target - np.array([controller.measured for _, controller, _ in hands]))
+                             references)
+        error = np.abs(rows.target - np.array(measured))
         within = np.logical_and.reduce(error <= rows.tolerance, axis=1).tolist()
         total = np.add.reduce(np.where(rows.moving, error, 0.0), axis=1).tolist()
         positions = reference.tolist()
         ticks: list[Tick | Exception] = []
-        for k, (_, controller, fresh) in enumerate(hands):
+        for k, controller in enumerate(controllers):
             goal = goals[k]
-            assert goal is not None
             try:
                 controller.reference = reference[k]
                 tick = Tick(controller._setpoint_message(positions[k]))
-                verdict = controller._verdict(goal, now, within[k], total[k]) if fresh else None
+                verdict = controller._verdict(goal, now, within[k], total[k]) if fresh[k] else None
                 result = controller._advance(goal, now, verdict=verdict) if verdict is not None else None
                 controller._end_tick(tick, goal, now, result)
                 ticks.append(tick)
