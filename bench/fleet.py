@@ -16,8 +16,9 @@ machine and Zenoh give before any commander work. The commander runs its control
 For N in the same series the floor is ramped too, with the same criterion: ``floor_hands`` is the largest N it
 holds (``floor_capped`` when it held the whole series), ``hands_vs_floor`` the commander's share of it.
 
-The CPU time of the commander's process (and of the floor's) per hand and tick is measured over each window too
-(``cpu_us_per_hand_tick``): unlike jitter, it hardly depends on what else the machine runs.
+The CPU time of the commander's process (and of the floor's) per hand and tick — per set-point the hosts received —
+is measured over each window too (``cpu_us_per_hand_tick``): unlike jitter, it hardly depends on what else the
+machine runs.
 
 Last line: one JSON object with hands, rate_hz, p99_jitter_us, dropped, the floor's figures, CPU per hand and tick
 (cpu_us_per_hand_tick, floor_cpu_us_per_hand_tick, cpu_vs_floor, at the commander's N), both series and how
@@ -168,13 +169,14 @@ def collect(session: zenoh.Session, groups: list[list[str]], rate: float, second
             driver: int) -> dict[str, float]:
     """Discard what the hosts measured so far, wait `seconds`, then fetch and summarise their figures.
 
-    ``driver``: the pid of the process in the commander's place, whose CPU time per hand and tick is measured
-    over the window: a cost that, unlike jitter, hardly depends on what else the machine runs."""
+    ``driver``: the pid of the process in the commander's place, whose CPU time per set-point the hosts received
+    is measured over the window: a cost that, unlike jitter, hardly depends on what else the machine runs. (Per
+    set-point received, not per tick due: a loop that falls behind skips ticks, or bunches them.)"""
     for group in groups:
         list(session.get(stats_key(group), timeout=5))
-    cpu, start = cpu_seconds(driver), time.monotonic()
+    cpu = cpu_seconds(driver)
     time.sleep(seconds)
-    cpu_us = (cpu_seconds(driver) - cpu) / (sum(len(g) for g in groups) * rate * (time.monotonic() - start)) * 1e6
+    cpu = cpu_seconds(driver) - cpu
     periods: list[np.ndarray] = []
     latencies: list[np.ndarray] = []
     dropped = received = 0
@@ -195,7 +197,8 @@ def collect(session: zenoh.Session, groups: list[list[str]], rate: float, second
     return {"hands": n, "p99_jitter_us": round(float(np.percentile(jitter, 99)), 1), "dropped": dropped,
             "received_fraction": round(received / (n * rate * seconds), 3),
             "latency_p50_us": round(float(np.percentile(latency, 50)), 1),
-            "latency_p99_us": round(float(np.percentile(latency, 99)), 1), "cpu_us_per_hand_tick": round(cpu_us, 2)}
+            "latency_p99_us": round(float(np.percentile(latency, 99)), 1),
+            "cpu_us_per_hand_tick": round(cpu / max(received, 1) * 1e6, 2)}
 
 
 def measure(n: int, rate: float, seconds: float, rt_priority: int, floor: bool = False) -> dict[str, float]:

@@ -131,7 +131,8 @@ class Phase:
 class Motion:
     """A phase's motion, over all the hand's actuated joints: one row of the arrays a tick steps hands with.
 
-    The joints the phase does not move have ``moving`` False, ``delta`` 0 and an infinite tolerance.
+    The joints the phase does not move have ``moving`` False, ``start`` and ``target`` at their reference (so
+    ``delta`` 0: the reference is ``start + fraction × delta`` on every joint), and an infinite tolerance.
     """
 
     start: np.ndarray
@@ -473,7 +474,9 @@ class HandController:
         if goal.request.max_velocity is not None:
             velocity = np.minimum(velocity, goal.request.max_velocity)
         duration = float(np.max(PEAK_VELOCITY_FACTOR * np.abs(phase.target - start) / velocity, initial=0.0))
-        start_row, target = self._row(joints, start), self._row(joints, phase.target)
+        assert self.reference is not None
+        # The joints the phase leaves alone stay at their reference: there, start = target and the path is still.
+        start_row, target = self._row(joints, start, self.reference), self._row(joints, phase.target, self.reference)
         goal.motion = Motion(start_row, target - start_row, target, self._row(joints, self.tolerance[joints], np.inf),
                              self._row(joints, True, False), now, duration)
         goal.best_error, goal.last_progress_at, goal.holding = math.inf, now, False
@@ -481,9 +484,9 @@ class HandController:
         goal.stage, goal.stage_since = "moving", now
         phase.started_ns = time.time_ns()
 
-    def _row(self, joints: np.ndarray, values: np.ndarray | bool, fill: float | bool = 0.0) -> np.ndarray:
-        """``values`` at ``joints``, ``fill`` at the hand's other actuated joints."""
-        row = np.full(len(self.names), fill)
+    def _row(self, joints: np.ndarray, values: np.ndarray | bool, fill: np.ndarray | float | bool) -> np.ndarray:
+        """``values`` at ``joints``, ``fill`` (a value, or one per joint) at the hand's other actuated joints."""
+        row = np.broadcast_to(fill, len(self.names)).copy()
         row[joints] = values
         return row
 
@@ -496,7 +499,7 @@ class HandController:
             motion = goal.motion
             assert motion is not None
             fraction = minimum_jerk(now, np.array(motion.since), np.array(motion.pace))
-            self.reference[:] = np.where(motion.moving, motion.start + fraction * motion.delta, self.reference)
+            self.reference[:] = motion.start + fraction * motion.delta
         return self._setpoint_message(self.reference.tolist())
 
     def _setpoint_message(self, position: list[float]) -> JointSetpoint:
@@ -733,18 +736,15 @@ class Stepper:
     def _move(controllers: list[HandController], fresh: list[bool], now: float,
               stack: MotionStack) -> list[Tick | Exception]:
         """The ticks of hands whose goals are moving (none past its deadline); ``fresh``: whose states to judge."""
-        goals, motions, references, measured = [], [], [], []
+        goals, motions, measured = [], [], []
         for controller in controllers:
             goal = controller.goal
-            assert goal is not None and goal.motion is not None
-            assert controller.reference is not None and controller.measured is not None
+            assert goal is not None and goal.motion is not None and controller.measured is not None
             goals.append(goal)
             motions.append(goal.motion)
-            references.append(controller.reference)
             measured.append(controller.measured)
         rows = stack.of(motions)
-        reference = np.where(rows.moving, rows.start + minimum_jerk(now, rows.since, rows.pace)[:, None] * rows.delta,
-                             references)
+        reference = rows.start + minimum_jerk(now, rows.since, rows.pace)[:, None] * rows.delta
         error = np.abs(rows.target - np.array(measured))
         within = np.logical_and.reduce(error <= rows.tolerance, axis=1).tolist()
         total = np.add.reduce(np.where(rows.moving, error, 0.0), axis=1).tolist()
