@@ -144,7 +144,7 @@ def floor_process(hands: list[str], rate: float, rt_priority: int) -> None:
                 seq += 1
                 for k, h in enumerate(hands):
                     publishers[k].put(JointSetpoint(h, seq, time.time_ns(), [JOINT], [0.0]), flush=last[k])
-                states.drain(lambda _state, _sample: None)
+                states.drain_latest(lambda _state, _sample: None)  # as the commander reads them
                 deadline += period_ns
         states.close()
         for publisher in publishers:

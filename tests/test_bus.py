@@ -347,6 +347,32 @@ def test_drained_subscriber_hands_samples_over_on_the_callers_thread(
         sub.close()
 
 
+def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
+    pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    a, b = pair
+    sub = bus.TypedSubscriber(b, "zee/*/state", HandState, capacity=64)
+    pubs = [bus.MsgPublisher(a, f"zee/h{k}/state") for k in range(3)]
+    got: list[tuple[str, int]] = []
+    try:
+        assert eventually(lambda: (pubs[0].put(HandState("h0", 0, 1, ["j"], [0.0]), flush=True),
+                                   sub.drain(lambda m, _s: None))[1] > 0)
+        time.sleep(0.05)
+        sub.drain(lambda m, _s: None)  # probes still in flight
+        for seq in range(1, 6):  # a loop that fell behind: five states of each hand waiting
+            for k, pub in enumerate(pubs):
+                pub.put(HandState(f"h{k}", seq, 1, ["j"], [float(seq)]), flush=True)
+        time.sleep(0.3)
+        decoded_before = sub.received
+        assert sub.drain_latest(lambda m, _s: got.append((m.hand, m.seq))) == 15
+        assert sorted(got) == [("h0", 5), ("h1", 5), ("h2", 5)]
+        assert sub.received - decoded_before == 3  # the superseded twelve were never decoded
+    finally:
+        for pub in pubs:
+            pub.close()
+        sub.close()
+
+
 def test_key_cache_declares_each_key_once_up_to_its_limit(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
     _, b = pair
     keys = bus.KeyCache(b, limit=2)

@@ -765,6 +765,20 @@ class TypedSubscriber(Generic[T]):
             count += 1
         return count
 
+    def drain_latest(self, handle: Callable[[T, zenoh.Sample], None]) -> int:
+        """Like :meth:`drain`, but of the samples waiting on one key only the latest is decoded and handed over;
+        how many were waiting. A control loop that fell behind reads each stream's newest message once, instead
+        of decoding messages already superseded while more keep coming."""
+        latest: dict[str, zenoh.Sample] = {}
+        count = 0
+        while (sample := self._sub.try_recv()) is not None:
+            if sample.kind == zenoh.SampleKind.PUT:
+                latest[str(sample.key_expr)] = sample
+            count += 1
+        for sample in latest.values():
+            self._deliver(sample, handle)
+        return count
+
     def _deliver(self, sample: zenoh.Sample, callback: Callable[[T, zenoh.Sample], None]) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
             return

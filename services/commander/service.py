@@ -4,8 +4,9 @@ It learns hands from the extractor's latched `model` + `catalog`, follows HAL pr
 runs one `HandController` per hand. One control thread steps every hand at its HAL's rate (learnt from
 ``<hand>/hal/info``), on a shared time grid and in a fixed order: each hand's set-points leave at a steady
 period whatever the number of hands, instead of queueing behind every other hand's state sample. States
-are read by that thread in one go per tick (no callback per sample). A new goal's first set-point is sent
-at once, from the request.
+are read by that thread in one go per tick (no callback per sample; of a hand's states waiting, only the newest
+is decoded), and the hands are stepped together (`core.Stepper`). A new goal's first set-point is sent at once,
+from the request.
 
 Every goal ends: a HAL whose states stop while its token lives aborts it as "hal stale" (HAL_STALE_S), a
 failure inside one hand's controller aborts that hand's goal and leaves the others alone, and a commander
@@ -17,7 +18,6 @@ lost HAL until the HAL stays silent for RECOVERY_S: the links drop and come back
 from __future__ import annotations
 
 import argparse
-import contextlib
 import logging
 import math
 import threading
@@ -334,7 +334,7 @@ class CommanderService:
             due = [s for s in slots if s.next_ns <= now_ns]
             for slot in due:
                 slot.next_ns += slot.period_ns
-            self.states.drain(self._observe)
+            self.states.drain_latest(self._observe)
             ticks = self._step(due, time.monotonic())
             for k, (slot, tick) in enumerate(ticks):
                 last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
@@ -360,9 +360,10 @@ class CommanderService:
         stopped). The hands are stepped together (`Stepper`), each under its lock."""
         ticks: list[Tick | Exception | None] = []
         stepped: list[int] = []  # the hands the stepper steps
-        with contextlib.ExitStack() as locks:
+        for slot in due:
+            slot.lock.acquire()
+        try:
             for slot in due:
-                locks.enter_context(slot.lock)
                 tick: Tick | Exception | None
                 try:
                     tick = self._check(slot, now)
@@ -376,6 +377,9 @@ class CommanderService:
             for k, tick in zip(stepped, self._stepper.step(controllers, now, judge=now >= self._doubt_until),
                                strict=True):
                 ticks[k] = tick
+        finally:
+            for slot in due:
+                slot.lock.release()
         out = []
         for slot, tick in zip(due, ticks, strict=True):
             if isinstance(tick, Exception):  # one hand's failure must not stop the others' streams
@@ -507,7 +511,7 @@ class CommanderService:
         # Its states are taken once hal/info has named the HAL's session: that query may still be on its way.
         deadline = time.monotonic() + FIRST_STATE_WAIT_S + (1.5 if slot.hal_session is None else 0.0)
         while slot.controller.measured is None:
-            self.states.drain(self._observe)
+            self.states.drain_latest(self._observe)
             if slot.controller.measured is not None or not self.presence.is_alive(slot.hand):
                 return
             if time.monotonic() >= deadline:
