@@ -4,12 +4,16 @@ The router (`zee.router --config deploy/router-acl.json5`, its own process) auth
 session with the users of the ACL's subjects, whose secrets `zee.credentials` generates for the run
 (as compose.yaml's `secrets` service does); the services use the client files it writes.
 The HAL runs in this process so its applied set-point count can be read exactly.
+
+The same roles (zee/access.py) inside `zee up`'s embedded mesh: its seed is a router, every service presents
+its role's user, and a raw zenoh process holding one role's password can do that role's operations only.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import os
 import re
 import subprocess
 import sys
@@ -23,18 +27,20 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from statewatch import StateWatch
 
 from schemas.custom import Defined, DefinitionRequest, Described, DescribeRequest
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint
 from services.hal_dummy.service import DummyHal
-from zee import bus, credentials, fleet
+from zee import access, bus, credentials, fleet
 from zee.client import HandClient
 from zee.hal import HalRunner, Reference
 from zee.hands import bundled
 from zee.model import HandModel
 from zee.router import RouterProcess, client_env
+from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -118,26 +124,6 @@ class WitnessHal(DummyHal):
         super().move(ref)
 
 
-class States:
-    """The latest HandState of one hand, as some session receives it."""
-
-    def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.count = 0
-        self.latest: HandState | None = None
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        self.count += 1
-        self.latest = state
-
-    def position(self) -> np.ndarray:
-        assert self.latest is not None
-        return np.array(self.latest.position)
-
-    def close(self) -> None:
-        self._sub.close()
-
-
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     d = Deployment(tmp_path_factory.mktemp("acl"))
@@ -183,11 +169,9 @@ def flood(session: zenoh.Session, key: str, messages: list[object], seconds: flo
 
 def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployment, hal: HalRunner,
                                                             operator: zenoh.Session) -> None:
-    states = States(operator, HAND)
+    states = StateWatch(operator, HAND)
     try:
-        time.sleep(0.3)
-        assert states.count > 0, "the operator session receives nothing at all"
-        before = states.position()
+        before = np.array(states.fresh(5).position)  # the operator session receives states
         # Fully valid set-points (every joint to its upper limit, a goal id of their own): only the
         # policy can stop them. The commander streams holding set-points meanwhile, so the HAL's
         # applied count grows anyway; the goal ids that reached move() tell whose were applied.
@@ -195,17 +179,14 @@ def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployme
         rogue = [JointSetpoint(hand=HAND, seq=i, stamp_ns=time.time_ns(), names=list(core.names),
                                position=core.upper.tolist(), goal_id=f"rogue{i}") for i in range(100)]
         sent = flood(operator, bus.KeySpace().hand(HAND).setpoint, rogue, 0.6)
-        time.sleep(0.2)
+        states.fresh(5, states=20)  # the HAL has looped on well past the flood
         assert sent > 50
         witness = hal.hal
         assert isinstance(witness, WitnessHal)
         assert not {g for g in witness.goals if g and g.startswith("rogue")}
         assert hal.stats().setpoint_garbage == 0 and hal.stats().setpoints_rejected == 0
-        assert np.allclose(states.position(), before, atol=1e-6), "the hand moved"
-        # The rogue session was alive the whole time: it kept receiving states.
-        count = states.count
-        time.sleep(0.1)
-        assert states.count > count
+        assert np.allclose(states.fresh(5).position, before, atol=1e-6), "the hand moved"
+        # (the rogue session was alive the whole time: it kept receiving states)
     finally:
         states.close()
     assert deployment.denied("operator", "Put (ingress)", f"zee/{HAND}/setpoint"), deployment.router_log()[-3000:]
@@ -228,7 +209,7 @@ def test_a_hal_may_publish_only_its_own_state(deployment: Deployment, hal: HalRu
                                               operator: zenoh.Session) -> None:
     # hal-left's credentials, but the state key of another hand: the router drops it.
     with bus.open_session(session_config("hal-left", deployment.router.endpoint)) as impostor:
-        states = States(operator, "right")
+        states = StateWatch(operator, "right")
         try:
             time.sleep(0.3)
             fake = HandState(hand="right", seq=0, stamp_ns=time.time_ns(), names=["j"], position=[0.0])
@@ -263,7 +244,9 @@ def test_ls_and_the_compose_health_checks_work_under_the_policy(deployment: Depl
                                                                 operator: zenoh.Session) -> None:
     rows = fleet.list_hands(operator, window_s=0.5)
     assert [(r.hand, r.hal_kind, r.commander) for r in rows] == [(HAND, "dummy", True)]
-    assert rows[0].catalog_actions and rows[0].state_rate_hz and rows[0].state_rate_hz > 400
+    # States reach the operator (a loaded 2-core machine runs a 500 Hz HAL at 150-400 Hz: no rate window here).
+    assert rows[0].catalog_actions and rows[0].state_rate_hz and rows[0].state_age_s is not None
+    assert rows[0].state_age_s < 1.0
     # What compose.yaml runs as health checks, each with its service's own credentials.
     checks = {"hal-left": ["--service", "hal", "--hand", HAND], "commander": ["--service", "commander", "--hand", HAND],
               "extractor": ["--service", "extractor", "--hand", HAND], "recorder": ["--query", "zee/@recorder/status"]}
@@ -345,3 +328,138 @@ def test_puts_outside_the_key_space_are_denied_to_every_role(deployment: Deploym
     assert not junk, sorted(set(junk))
     for user in ("operator", "commander", "extractor", "hal-left"):
         assert deployment.denied(user, "Put (ingress)", "zee/junk/x"), user
+
+
+# ------------------------------------------------------------------------------ the embedded mesh's roles
+
+def test_the_shipped_config_holds_the_roles_of_zee_access() -> None:
+    # One definition of the roles: what the hardened router enforces is what `zee up` enforces.
+    def normalised(block: dict[str, object]) -> object:
+        return json.loads(zenoh.Config.from_json5(json.dumps({"access_control": block})).get_json("access_control"))
+
+    shipped = json.loads(zenoh.Config.from_file(str(ACL)).get_json("access_control"))
+    assert shipped == normalised(access.access_control([HAND, "right"]))
+
+
+GHOST = "ghost"  # a hand the stack was told about (it has a hal-ghost user) but that nothing serves
+NOBODY = "nobody"  # a hand the stack was not told about
+# What each probe does (kind, key); the raw process does all of them, tagging each with its user.
+PROBES = {
+    "put state": ("put", f"zee/{GHOST}/state"),
+    "put another hand's state": ("put", f"zee/{NOBODY}/state"),
+    "put set-point": ("put", f"zee/{GHOST}/setpoint"),
+    "put catalog": ("put", f"zee/{GHOST}/catalog"),
+    "put goal result": ("put", f"zee/{GHOST}/goal/g1/result"),
+    "put junk": ("put", "zee/junk/x"),
+    "serve grasp": ("serve", f"zee/{GHOST}/rpc/grasp"),
+    "serve define": ("serve", f"zee/{GHOST}/rpc/define"),
+    "serve hal info": ("serve", f"zee/{GHOST}/hal/info"),
+    "serve recorder": ("serve", "zee/@recorder/status"),
+    "alive hal": ("token", f"zee/{GHOST}/alive/hal"),
+    "alive commander": ("token", f"zee/{GHOST}/alive/commander"),
+    "alive extractor": ("token", f"zee/{GHOST}/alive/extractor"),
+}
+# The roles, as the issue states them: each may do its own operations and none of another's.
+ALLOWED = {
+    access.OPERATOR: set(),
+    access.COMMANDER: {"put set-point", "put goal result", "serve grasp", "alive commander"},
+    access.EXTRACTOR: {"put catalog", "serve define", "alive extractor"},
+    access.RECORDER: {"serve recorder"},
+    access.hal_user(GHOST): {"put state", "serve hal info", "alive hal"},
+    access.HAL: {"put state", "put another hand's state", "serve hal info", "alive hal"},
+    access.OWNER: set(PROBES),
+}
+# Plain zenoh and json, as any program holding one role's credentials would be: it does every probe, says
+# "ready", and holds its queryables and tokens until its stdin closes.
+RAW_ROLE = """
+import json, os, sys, time, zenoh
+user, probes = os.environ["ROLE_USER"], json.loads(os.environ["PROBES"])
+conf = {"mode": "client", "connect": {"endpoints": [os.environ["ENDPOINT"]]},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"auth": {"usrpwd": {"user": user, "password": os.environ["ROLE_PASSWORD"]}}}}
+with zenoh.open(zenoh.Config.from_json5(json.dumps(conf))) as s:
+    held = []
+    for kind, key in probes.values():
+        if kind == "serve":
+            held.append(s.declare_queryable(key, lambda q: q.reply(q.key_expr, user)))
+        elif kind == "token":
+            held.append(s.liveliness().declare_token(key))
+    time.sleep(0.5)
+    for _ in range(3):
+        for kind, key in probes.values():
+            if kind == "put":
+                s.put(key, user)
+        time.sleep(0.1)
+    print("ready", flush=True)
+    sys.stdin.read()
+    for h in held:
+        h.undeclare()
+"""
+
+
+@pytest.fixture(scope="module")
+def embedded(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """`zee up`'s stack: its seed a router holding each session to its role."""
+    with Stack(bus.free_port(), log_dir=tmp_path_factory.mktemp("embedded"), hands=[HAND, GHOST]) as stack:
+        stack.extractor(SOURCE)
+        stack.commander()
+        stack.hal_dummy(SOURCE)
+        stack.wait_ready(HAND, 60)
+        yield stack
+
+
+def probe(stack: Stack, user: str) -> set[str]:
+    """The probes a raw zenoh process holding ``user``'s credentials got through the seed."""
+    assert stack.session is not None
+    session = stack.session  # the seed's own session: it sees what the router let in
+    puts: set[str] = set()
+    subs = [session.declare_subscriber(key, lambda s: s.payload.to_string() == user and puts.add(str(s.key_expr)))
+            for kind, key in PROBES.values() if kind == "put"]
+    env = {**os.environ, "ROLE_USER": user, "ROLE_PASSWORD": credentials.installation(user=user).password,
+           "ENDPOINT": bus.loopback(stack.port), "PROBES": json.dumps(PROBES)}
+    raw = subprocess.Popen([sys.executable, "-c", RAW_ROLE], env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           text=True)
+    try:
+        assert raw.stdout is not None and raw.stdout.readline().strip() == "ready", f"{user}: {raw.wait(10)}"
+        time.sleep(0.3)
+        done = set()
+        for name, (kind, key) in PROBES.items():
+            if kind == "put":
+                got = key in puts
+            elif kind == "serve":
+                got = any(r.ok is not None and r.ok.payload.to_string() == user
+                          for r in session.get(key, timeout=1.0, target=zenoh.QueryTarget.ALL))
+            else:
+                got = any(r.ok is not None for r in session.liveliness().get(key, timeout=1.0))
+            if got:
+                done.add(name)
+        return done
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        assert raw.stdin is not None
+        raw.stdin.close()
+        raw.wait(10)
+
+
+@pytest.mark.parametrize("user", list(ALLOWED))
+def test_in_the_embedded_mesh_a_role_can_do_its_own_operations_only(embedded: Stack, user: str) -> None:
+    assert probe(embedded, user) == ALLOWED[user]
+
+
+def test_the_embedded_mesh_runs_under_its_roles(embedded: Stack) -> None:
+    # Every service of the stack presents its own role's user, and the stack works: an operator (what the
+    # client commands present) sends a goal that moves the hand; a define goes through the extractor.
+    assert {name: service.user for name, service in embedded.services.items()} == {
+        "extractor": access.EXTRACTOR, "commander": access.COMMANDER, f"hal_dummy:{HAND}": access.hal_user(HAND)}
+    assert embedded.hal_user(f"{NOBODY}=a.urdf") == access.HAL  # a hand the seed was not told about
+    conf = credentials.secure(bus.client_config([bus.loopback(embedded.port)]),
+                              credentials.installation(user=access.OPERATOR))
+    with bus.open_session(conf) as operator, HandClient(operator, HAND) as client:
+        result = client.grasp(GraspGoal("trig", ["index"], closure=80.0), timeout=30)
+        assert result is not None and result.status == GoalStatus.SUCCEEDED, result
+        assert result.positions["index_mcp"] > 0.1
+        client.grasp(GraspGoal("trig", ["index"], closure=0.0), timeout=30)
+        keys = bus.KeySpace().hand(HAND)
+        described = bus.call(operator, keys.rpc("describe"), DescribeRequest("trig"), Described, timeout=10)
+        assert described.actions

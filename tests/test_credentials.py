@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from zee import bus, credentials
+from zee import access, bus, credentials
 from zee.router import RouterProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,6 +39,7 @@ def test_config_dir_follows_xdg_then_home(tmp_path: Path) -> None:
     assert credentials.config_dir({credentials.ENV_CONFIG_DIR: "/x", "XDG_CONFIG_HOME": "/y"}) == Path("/x")
 
 
+@pytest.mark.process
 def test_processes_starting_together_share_one_password(tmp_path: Path) -> None:
     code = "from zee import credentials; print(credentials.installation().password)"
     env = {**os.environ, credentials.ENV_CONFIG_DIR: str(tmp_path / "race")}
@@ -54,9 +55,29 @@ def test_client_config_opens_as_it_is(tmp_path: Path) -> None:
     assert mode(path) == 0o600
     conf = zenoh.Config.from_file(str(path))
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
-    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == credentials.installation(env).user
+    # As the operator role: an outside program may send goals and read, not publish.
+    operator = credentials.installation(env, access.OPERATOR)
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == operator.user == "operator"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == operator.password
 
 
+def test_every_role_has_its_own_password_and_users_are_added_without_changing_others(tmp_path: Path) -> None:
+    env = {credentials.ENV_CONFIG_DIR: str(tmp_path)}
+    (tmp_path / credentials.CREDENTIALS_FILE).write_text("zee:old-password\n")  # an older installation's file
+    assert credentials.installation(env).password == "old-password"  # the owner, kept
+    roles = {user: credentials.installation(env, user).password for user in access.ROLES}
+    assert len(set(roles.values())) == len(roles)
+    credentials.ensure_users(["hal-left"], env)
+    assert credentials.installation({**env, credentials.ENV_USER: "hal-left"}).user == "hal-left"
+    assert {user: credentials.installation(env, user).password for user in access.ROLES} == roles
+    assert mode(tmp_path / credentials.CREDENTIALS_FILE) == 0o600
+    with pytest.raises(ValueError, match="no password for user 'hal-right'"):
+        credentials.installation(env, "hal-right")  # only `zee up` makes a hand's HAL user
+    with pytest.raises(ValueError, match="invalid user name"):
+        credentials.ensure_users(["a:b"], env)
+
+
+@pytest.mark.process
 def test_the_embedded_mesh_needs_the_credentials(port: int, zee_config_dir: Path) -> None:
     with bus.open_session(bus.embedded_config(port, seed=True)) as seed:
         with bus.open_session(bus.embedded_config(port, seed=False)) as member:
@@ -103,6 +124,7 @@ def test_deployment_secrets_are_generated_once_per_user(tmp_path: Path) -> None:
     assert dictionary.read_text() == before  # a restart keeps the passwords
 
 
+@pytest.mark.process
 def test_router_binds_loopback_and_warns_without_auth_elsewhere(tmp_path: Path) -> None:
     from zee import router
 
@@ -117,6 +139,7 @@ def test_router_binds_loopback_and_warns_without_auth_elsewhere(tmp_path: Path) 
     assert "without authentication" not in log2.read_text()
 
 
+@pytest.mark.process
 @pytest.mark.parametrize("user", ["operator"])
 def test_deployment_secrets_work_with_the_hardened_router(tmp_path: Path, user: str) -> None:
     secrets_dir = tmp_path / "secrets"

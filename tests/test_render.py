@@ -11,9 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, extraction, load_hand
+from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
 
+from tests.handtext import URDF
 from zee import render
 from zee.catalog_io import write_catalog
 from zee.errors import ZeeError
@@ -51,7 +52,7 @@ def sheet(name: str, cache: dict[str, bytes]) -> bytes:
     return cache[name]
 
 
-@pytest.mark.parametrize("name", HANDS)
+@pytest.mark.parametrize("name", tiered(HANDS))
 def test_every_tile_shows_the_hand_at_the_expected_size(name: str, sheets: dict[str, bytes]) -> None:
     actions = extraction(name).catalog.actions
     png = sheet(name, sheets)
@@ -93,6 +94,7 @@ def test_a_moved_finger_is_drawn_where_it_moved(sheets: dict[str, bytes]) -> Non
     assert np.linalg.norm(index - thumb) > 30  # pixels
 
 
+@pytest.mark.process
 def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Path) -> None:
     urdf, srdf = bundled()["three_finger"]
     first = render.render_sheet(load_hand("bundled:three_finger"), extraction("bundled:three_finger").catalog)
@@ -107,6 +109,7 @@ def test_same_input_same_bytes_in_process_and_from_the_command_line(tmp_path: Pa
     assert out.read_bytes() == first
 
 
+@pytest.mark.slow
 def test_mesh_hand_is_deterministic_and_decimated_within_budget(sheets: dict[str, bytes]) -> None:
     hand = load_hand("heri_II")
     meshes = render.hand_meshes(hand, render.SHEET_BUDGET)
@@ -162,3 +165,41 @@ def test_a_catalog_of_another_hand_is_refused() -> None:
     foreign = extraction("bundled:five_finger").catalog.actions[0]
     with pytest.raises(ZeeError, match="not an actuated joint"):
         render.action_configuration(gripper, foreign)
+
+
+def prefixed_tiny_hand(directory: Path) -> Path:
+    """The tiny test hand as a .xacro whose every name starts with the argument `prefix`."""
+    prefixed = URDF.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
+        'joint="', 'joint="$(arg prefix)')
+    xacro = directory / "tiny.urdf.xacro"
+    xacro.write_text(prefixed.replace('<robot name="$(arg prefix)tiny">', '<robot name="tiny" '
+                                      'xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:arg name="prefix" '
+                                      'default=""/>'))
+    return xacro
+
+
+def test_xacro_arguments_reach_the_drawn_hand(tmp_path: Path) -> None:
+    """`zee render` takes the hand-description options every command that loads a hand takes (#12)."""
+    xacro = prefixed_tiny_hand(tmp_path)
+    out = tmp_path / "pinch.png"
+    action = ["--action", "single_joint_multiple_tips_2", "--elements", "l_left_joint", "-o", str(out)]
+    assert render.main([str(xacro), "--xacro-arg", "prefix:=l_", *action]) == 0
+    assert decode(out.read_bytes()).shape[:2] == (render.SINGLE_PX[1], render.SINGLE_PX[0])
+    assert render.main([str(xacro), *action]) == 2  # without the argument the joint is 'left_joint'
+
+
+@pytest.mark.process
+def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> None:
+    from services.extractor.service import HandSource
+    from zee import bus
+    from zee.handinput import HandOptions
+    from zee.viewer import Viewer
+
+    xacro = prefixed_tiny_hand(tmp_path)
+    with bus.open_session(bus.peer_config([bus.loopback(bus.free_port())])) as session:
+        viewer = Viewer(session, [HandSource.parse(f"tiny={xacro}")], port=bus.free_port(),
+                        options=HandOptions(xacro_args=("prefix:=l_",)))
+        try:
+            assert viewer.scenes["tiny"].model.actuated == ["l_left_joint"]
+        finally:
+            viewer.close()

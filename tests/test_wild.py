@@ -6,10 +6,11 @@ from pathlib import Path
 
 import msgspec
 import pytest
+from conftest import tiered
+from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
 from services.extractor.extract import extract
-from tests.wildhands import wild_extraction, wild_files, wild_model, wild_path
 from zee import cli
 from zee.model import HandModel
 from zee.srdf import UnknownEndEffector
@@ -62,9 +63,41 @@ def test_explain_lists_the_arm_as_outside_the_hand(capsys: pytest.CaptureFixture
     assert all(joint in out for joint in PANDA_ARM)
 
 
+ARM_GROUP = '<group name="panda_arm"><chain base_link="panda_link0" tip_link="panda_link8"/></group>'
+FINGER_GROUPS = ('<group name="left"><chain base_link="panda_hand" tip_link="panda_leftfinger"/></group>'
+                 '<group name="right"><chain base_link="panda_hand" tip_link="panda_rightfinger"/></group>')
+
+
+@pytest.mark.parametrize("groups", [ARM_GROUP, ARM_GROUP.replace(
+    '<chain base_link="panda_link0" tip_link="panda_link8"/>', "".join(f'<joint name="{j}"/>' for j in PANDA_ARM))])
+def test_an_srdf_with_only_the_arm_group_never_makes_the_arm_a_finger(groups: str, tmp_path: Path) -> None:
+    """A MoveIt SRDF written for arm planning (xArm7 + Ability hand in dex-urdf: one `xarm7` group of joints, no
+    end effector) names only the arm; the hand hanging below it is found by inference, the arm stays outside."""
+    urdf, _ = wild_files("panda")
+    srdf = tmp_path / "arm.srdf"
+    srdf.write_text(f'<?xml version="1.0"?><robot name="panda">{groups}</robot>')
+    hand = HandModel(urdf, srdf)
+    assert [f.name for f in hand.fingers] == ["panda_leftfinger", "panda_rightfinger"]
+    assert hand.palm == "panda_hand"
+    assert hand.outside == PANDA_ARM
+    assert "'panda_arm' carry the hand" in hand.choice.reason
+    assert not {j for a in extract(hand).catalog.actions for j in a.targets} & set(PANDA_ARM)
+
+
+def test_finger_groups_beside_an_arm_group_are_the_fingers(tmp_path: Path) -> None:
+    urdf, _ = wild_files("panda")
+    srdf = tmp_path / "arm_and_fingers.srdf"
+    srdf.write_text(f'<?xml version="1.0"?><robot name="panda">{ARM_GROUP}{FINGER_GROUPS}</robot>')
+    hand = HandModel(urdf, srdf)
+    assert [f.name for f in hand.fingers] == ["left", "right"]
+    assert hand.outside == PANDA_ARM
+    assert "not 'panda_arm'" in hand.choice.reason
+
+
 # ----------------------------------------------------------------------------------------------- shadow
 
 
+@pytest.mark.slow
 def test_shadow_through_xacro_defaults_five_fingers_and_no_wrist() -> None:
     hand = wild_model("shadow")
     fingers = {f.name for f in hand.fingers}
@@ -106,6 +139,7 @@ def test_robotiq_2f85_xacro_without_srdf() -> None:
     assert set(dropped) == {"robotiq_85_left_inner_knuckle_link", "robotiq_85_right_inner_knuckle_link"}
 
 
+@pytest.mark.slow
 def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
     hand = wild_model("allegro")
     assert len(hand.fingers) == 4
@@ -119,7 +153,7 @@ def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
 # -------------------------------------------------------------------------------------------- zee srdf
 
 
-@pytest.mark.parametrize("name", ["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"])
+@pytest.mark.parametrize("name", tiered(["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"]))
 def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) -> None:
     urdf, _ = wild_files(name)
     inferred = wild_model(name) if name != "shadow" else HandModel(urdf)
@@ -135,6 +169,7 @@ def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) 
 # --------------------------------------------------------------------------------------------- hand id
 
 
+@pytest.mark.slow
 def test_the_hand_id_is_the_robot_name(capsys: pytest.CaptureFixture[str]) -> None:
     urdf, _ = wild_files("allegro")
     assert cli.main(["extract", str(urdf), "-q", "--json"]) == 0
@@ -148,7 +183,7 @@ def test_missing_wild_corpus_path_skips() -> None:
 @pytest.mark.parametrize("name", ["schunk", "robotiq_2f_140", "robotiq_3f", "qbhand", "heri_II", "test_ee",
                                   "two_finger_mimic"])
 def test_inference_finds_the_fingertips_the_curated_srdfs_give(name: str) -> None:
-    from tests.conftest import corpus_files
+    from conftest import corpus_files
 
     urdf, srdf = corpus_files(name)
     inferred, given = HandModel(urdf), HandModel(urdf, srdf)

@@ -12,7 +12,8 @@ import math
 import operator
 from collections.abc import Callable
 
-from zee.errors import LimitExceeded
+from schemas.messages import ErrorCode
+from zee.errors import LimitExceeded, ZeeError
 from zee.limits import EXPRESSION_CHARS, EXPRESSION_DEPTH
 
 Fn = Callable[[float], float]
@@ -37,8 +38,11 @@ _FUNCTIONS: dict[str, Callable[[float], float]] = {
 _CONSTANTS = {"pi": math.pi, "e": math.e}
 
 
-class ExpressionError(ValueError):
-    """The text is not an expression of `x` that zee accepts."""
+class ExpressionError(ZeeError, ValueError):
+    """The text is not an expression of `x` that zee accepts (a ValueError too, as it always was)."""
+
+    code = "bad_expression"
+    reply_code = ErrorCode.BAD_REQUEST
 
 
 def compile_expression(text: str) -> Fn:
@@ -81,11 +85,11 @@ def _build(node: ast.expr) -> Fn:
             fn, a, b = _BINARY[type(op)], _build(left), _build(right)
             return lambda x: fn(a(x), b(x))
         case ast.UnaryOp(op=op, operand=operand) if type(op) in _UNARY:
-            fn, a = _UNARY[type(op)], _build(operand)
-            return lambda x: fn(a(x))
+            unary, a = _UNARY[type(op)], _build(operand)
+            return lambda x: unary(a(x))
         case ast.Call(func=ast.Name(id=name), args=[arg], keywords=[]) if name in _FUNCTIONS:
-            fn, a = _FUNCTIONS[name], _build(arg)
-            return lambda x: fn(a(x))
+            function, a = _FUNCTIONS[name], _build(arg)
+            return lambda x: function(a(x))
     raise ExpressionError(f"'{ast.unparse(node)}' is not allowed (only numbers, x, + - * / ^ and math functions)")
 
 

@@ -42,12 +42,15 @@ import numpy as np
 
 from schemas.catalog import ActionCatalog, Contact, MultiPinchTight, PinchLoose, PinchTight
 from zee.errors import ZeeError
+from zee.exitcodes import run_command
+from zee.handinput import HandOptions
 
 # matplotlib, pinocchio and the hand model are imported where they are used: `zee --help` and every other
 # subcommand import this module to list `render`, and should not pay for them.
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
+    from matplotlib.typing import RcKeyType
 
     from schemas.catalog import AnyAction
     from zee.model import HandModel
@@ -76,7 +79,7 @@ MUTED = "#5a6472"
 AMBIENT, DIFFUSE = 0.38, 0.62
 
 # Fixed style so a user's matplotlibrc cannot change the picture (or its bytes).
-_STYLE: dict[str, Any] = {
+_STYLE: dict[RcKeyType, Any] = {
     "font.family": "DejaVu Sans",
     "savefig.facecolor": BACKGROUND,
     "figure.facecolor": BACKGROUND,
@@ -459,8 +462,9 @@ class Painter:
             t = np.concatenate(tris)
             order = np.argsort((t @ self.view.back).mean(axis=1), kind="stable")
             xy = self.view.project(t.reshape(-1, 3)).reshape(-1, 3, 2)[order]
-            ax.add_collection(PolyCollection(xy, facecolors=GHOST, edgecolors=GHOST, linewidths=0.3, zorder=0.5),
-                              autolim=False)
+            ghost = PolyCollection(xy, facecolors=GHOST, edgecolors=GHOST,  # type: ignore[arg-type]  # see below
+                                   linewidths=0.3, zorder=0.5)
+            ax.add_collection(ghost, autolim=False)
 
     def draw(self, ax: Axes, world: list[np.ndarray | None], colours: list[tuple[float, float, float]],
              frame: Frame, contacts: Sequence[Contact] = (), linewidth: float = 0.3) -> None:
@@ -489,10 +493,11 @@ class Painter:
             order = np.argsort(depth, kind="stable")  # far to near; ties keep geometry order
             xy = self.view.project(t.reshape(-1, 3)).reshape(-1, 3, 2)[order]
             colors = faces[order]
-            # An (n, 3, 2) array takes matplotlib's fast path (path codes built once); autolim off because the
-            # limits are the shared frame.
-            ax.add_collection(PolyCollection(xy, facecolors=colors, edgecolors=colors, linewidths=linewidth,
-                                             antialiaseds=True), autolim=False)
+            # An (n, 3, 2) array takes matplotlib's fast path (path codes built once; its stub wants a Sequence);
+            # autolim off because the limits are the shared frame.
+            polys = PolyCollection(xy, facecolors=colors, edgecolors=colors,  # type: ignore[arg-type]
+                                   linewidths=linewidth, antialiaseds=True)
+            ax.add_collection(polys, autolim=False)
         arrow = 0.16 * frame.size
         for c in contacts:
             p = self.view.project(np.array(c.point))
@@ -681,7 +686,6 @@ def cmd_render(args: argparse.Namespace) -> int:
     import time
 
     from zee.cli import resolve_hand  # at call time: zee.cli imports this module
-    from zee.model import HandModel
 
     if args.sim:  # the physics scene through MuJoCo's offscreen renderer
         from services.hal_mujoco.service import render_scene
@@ -689,7 +693,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return render_scene(args.urdf, args.srdf, args.sim, args.output)
     urdf, srdf = resolve_hand(args.urdf, args.srdf)
     start = time.perf_counter()
-    hand = HandModel(urdf, srdf, open_state=args.open_state)
+    hand = HandOptions.from_args(args).load(urdf, srdf, open_state=args.open_state)
     catalog = _load_catalog(hand, args.catalog)
     if args.action:
         action = select_action(catalog, args.action, args.elements)
@@ -729,6 +733,7 @@ def add_commands(subparsers: Any) -> None:
     p.add_argument("--open-state", default="open", metavar="NAME", help="SRDF group_state used as the open pose")
     p.add_argument("--sim", metavar="SCENE", help="instead: a picture of this hal_mujoco scene (file or shipped "
                    "name; the hand is the scene's unless given) through MuJoCo's offscreen renderer")
+    HandOptions.add_arguments(p)
     p.set_defaults(run=cmd_render)
 
 
@@ -736,11 +741,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="zee")
     add_commands(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["render", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.run(args))
-    except ZeeError as exc:
-        print(f"zee render: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.run(args), "zee render")
 
 
 if __name__ == "__main__":
