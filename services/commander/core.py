@@ -293,13 +293,13 @@ class HandController:
         goal = self.goal = Goal(goal_id or self.new_goal_id(), request, phases, now, stage_since=now)
         try:
             self._advance(goal, now, judge=False)  # a phase without wait starts moving at once: nothing can end yet
-            tick = Tick(self._setpoint(now))
+            setpoint = self._setpoint(now)
         except Exception:  # refused after all: the running goal goes on (and still gets its result)
             self.goal = previous
             raise
+        tick = Tick(setpoint if send is None else None)
         if send is not None:
-            send(tick.setpoint)
-            tick.setpoint = None
+            send(setpoint)
         if previous is not None:
             tick.results.append(self._finish(GoalStatus.PREEMPTED, "a newer goal took over", now, previous))
         if goal.request.deadline_s is not None:
