@@ -145,7 +145,8 @@ class SessionLog:
                     self._remotes[zid] = remote
                     verb = "connected"
                 else:
-                    remote = self._remotes.pop(zid, None) or _Remote(str(event.transport.whatami).lower(), "?", None)
+                    known = self._remotes.pop(zid, None)
+                    remote = known or _Remote(str(event.transport.whatami).lower(), "?", None)
                     verb = "left"
                 count = len(self._remotes)
             log.info("%s %s; %d session%s connected", remote.describe(zid), verb, count, "" if count == 1 else "s")

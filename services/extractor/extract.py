@@ -32,7 +32,7 @@ from schemas import (
 )
 from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
 from services.extractor.pinch import PinchSearch
-from services.extractor.roles import FLEXION, joint_roles
+from services.extractor.roles import FLEXION, JointRole, joint_roles
 from services.extractor.selfcollision import SelfCollision
 from zee.model import HandModel
 
@@ -122,7 +122,7 @@ class _Stopper:
 
 
 def _finger_primitives(
-    hand: HandModel, rejected: list[Rejection], roles: dict[str, object] | None
+    hand: HandModel, rejected: list[Rejection], roles: dict[str, JointRole] | None
 ) -> list[AnyAction]:
     """Trig, TipFlex and FingFlex from the joints that move only one finger (only its flexion joints unless
     `roles` is None: the reference rules)."""

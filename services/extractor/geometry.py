@@ -67,7 +67,7 @@ class TipGeometry:
         self.queries = 0
         self._q_act = np.zeros(len(hand.actuated))
         self._clamp = True
-        self._transforms = {}
+        self._transforms: dict[int, coal.Transform3s] = {}
         # Joint values of the current configuration, for clearance certificates (None outside the limits).
         self.full: np.ndarray | None = None
 
@@ -85,7 +85,7 @@ class TipGeometry:
         else:
             pin.forwardKinematics(self.hand.model, self.data, q)
         pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
-        self._transforms: dict[int, coal.Transform3s] = {}
+        self._transforms = {}
 
     def transform(self, index: int) -> coal.Transform3s:
         """coal placement of geometry `index` at the current configuration (made once per configuration)."""

@@ -215,7 +215,9 @@ class PinchSearch:
                 touching[a] = touching[b] = True
         return all(touching.values())
 
-    def first_contact(self, pose: np.ndarray, fingers: tuple[str, ...], pairs: list[Pair] = ()) -> np.ndarray | None:
+    def first_contact(
+        self, pose: np.ndarray, fingers: tuple[str, ...], pairs: Sequence[Pair] = ()
+    ) -> np.ndarray | None:
         """First pose on the open → `pose` segment where every tip touches another (exact geometry), provided
         no pair of `pairs` blocks the way there."""
         def touching(c: float) -> bool:

@@ -92,7 +92,7 @@ class LogInfo:
         return out
 
 
-def _percentiles(values: array) -> dict[str, float]:
+def _percentiles(values: array[int]) -> dict[str, float]:
     if not values:
         return {}
     import numpy as np
@@ -106,7 +106,7 @@ def log_info(paths: Iterable[str | Path]) -> LogInfo:
     reports: list[FileReport] = []
     channels: dict[str, ChannelInfo] = {}
     last_seq: dict[str, int] = {}
-    latencies: dict[str, array] = {}
+    latencies: dict[str, array[int]] = {}
     info = LogInfo(reports, channels)
     goal_ids: set[tuple[str, str]] = set()
     for m in iter_log(paths, reports=reports):

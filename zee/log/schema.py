@@ -17,7 +17,8 @@ from schemas.recorder import LivelinessChange
 from zee.keys import PUBLISHED_TYPES
 
 # Every type published on a key of the space (zee.keys), and the recorder's own liveliness changes.
-MESSAGE_TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in (*PUBLISHED_TYPES, LivelinessChange)}
+_LOGGED_TYPES: tuple[type[msgspec.Struct], ...] = (*PUBLISHED_TYPES, LivelinessChange)
+MESSAGE_TYPES_BY_NAME: dict[str, type[msgspec.Struct]] = {t.__name__: t for t in _LOGGED_TYPES}
 SEQ_TYPES = (HandState, JointSetpoint)
 STAMP_TYPES = (HandState, JointSetpoint, GoalFeedback, GoalResult)
 LATCHED_TYPES = (HandInfo, ActionCatalog)
