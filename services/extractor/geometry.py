@@ -108,6 +108,13 @@ class TipGeometry:
         normal = gap / length if result.min_distance > 0 and length > 1e-12 else np.array(result.normal)
         return Witness(float(result.min_distance), p1, p2, normal, objects[i].parentJoint, objects[j].parentJoint)
 
+    def signed_distance(self, i: int, shape1: coal.CollisionGeometry, j: int, shape2: coal.CollisionGeometry) -> float:
+        """`witness(...).distance` alone: the same coal query without building the witness."""
+        result = coal.DistanceResult()
+        coal.distance(shape1, self.transform(i), shape2, self.transform(j), self._request, result)
+        self.queries += 1
+        return float(result.min_distance)
+
     def distance(self, finger1: str, finger2: str) -> Witness:
         """Smallest signed distance between any shape of tip 1 and any shape of tip 2."""
         best: Witness | None = None
@@ -125,36 +132,39 @@ class TipGeometry:
         best = math.inf
         for i, shape1 in self.shapes[finger1]:
             for j, shape2 in self.shapes[finger2]:
-                best = min(best, self.witness(i, convex(shape1), j, convex(shape2)).distance)
+                best = min(best, self.signed_distance(i, convex(shape1), j, convex(shape2)))
         return best
 
-    def nearest_partners(self, fingers: tuple[str, ...], enough: float) -> dict[str, Witness]:
-        """For each finger, the witness of its nearest partner among `fingers` (the first pair in combination
-        order on a tie), or of one partner within `enough` when there is one: what a caller needs to tell
-        "within `enough`" from "this far".
+    def far_partners(self, fingers: tuple[str, ...], enough: float) -> list[Witness]:
+        """For each finger whose nearest partner among `fingers` is farther than `enough`, the witness of that
+        partner (the first pair in combination order on a tie).
 
-        Exact shapes are measured only where their hulls could be nearer than the nearest pair found: a
-        pair whose hull distance exceeds that (by more than coal's precision) cannot be the nearest."""
+        Witnesses are built only for those, and exact mesh tips are measured only where their hulls could be
+        nearer than the nearest pair found: a pair whose hull distance exceeds that (by more than coal's
+        precision) cannot be the nearest."""
         pairs = list(combinations(fingers, 2))
+        bounds = {p: self.lower_bound(*p) for p in pairs}  # the distances themselves on hulls
         measured: dict[tuple[str, str], Witness] = {}
-        if not self.exact:
-            measured = {p: self.distance(*p) for p in pairs}
-        bounds = {p: (measured[p].distance if p in measured else self.lower_bound(*p)) for p in pairs}
-        nearest: dict[str, Witness] = {}
+
+        def value(p: tuple[str, str]) -> float:
+            if not self.exact:
+                return bounds[p]
+            if p not in measured:
+                measured[p] = self.distance(*p)
+            return measured[p].distance
+
+        far: list[Witness] = []
         for f in fingers:
-            best: tuple[int, Witness] | None = None
+            best: tuple[float, int, tuple[str, str]] | None = None
             for k, p in sorted(enumerate(p for p in pairs if f in p), key=lambda kp: bounds[kp[1]]):
-                if best is not None and (best[1].distance <= enough or
-                                         bounds[p] > max(best[1].distance, 0.0) + SLACK):
+                if best is not None and (best[0] <= enough or bounds[p] > max(best[0], 0.0) + SLACK):
                     break
-                if p not in measured:
-                    measured[p] = self.distance(*p)
-                w = measured[p]
-                if best is None or (w.distance, k) < (best[1].distance, best[0]):
-                    best = (k, w)
+                if best is None or (value(p), k) < best[:2]:
+                    best = (value(p), k, p)
             assert best is not None
-            nearest[f] = best[1]
-        return nearest
+            if best[0] > enough:
+                far.append(measured[best[2]] if best[2] in measured else self.distance(*best[2]))
+        return far
 
     def touching(self, finger1: str, finger2: str) -> bool:
         """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).

@@ -160,10 +160,9 @@ class PinchSearch:
         def objective(x: np.ndarray, clamp: bool) -> tuple[float, np.ndarray]:
             geometry.set_configuration(self.full(box, x), clamp, jacobians=True)
             value, grad = 0.0, np.zeros(len(box.joints))
-            for w in geometry.nearest_partners(fingers, reach).values():
-                if w.distance > reach:
-                    value += w.distance - reach
-                    grad += geometry.gradient(w)[box.joints]
+            for w in geometry.far_partners(fingers, reach):
+                value += w.distance - reach
+                grad += geometry.gradient(w)[box.joints]
             return value, grad
 
         return objective

@@ -62,6 +62,7 @@ class SelfCollision:
         self.radius = np.array([g.aabb_radius for g in self.exact])
         self.clearance = posed.clearance if posed.clearance is not None else Clearance(hand)
         self._distance_request = coal.DistanceRequest()
+        self._pair_arrays: dict[tuple[Pair, ...], tuple[np.ndarray, list[int], np.ndarray]] = {}
         self._collision_request = coal.CollisionRequest()
         self._contact_request = coal.CollisionRequest()
         self._contact_request.num_max_contacts = 16
@@ -95,14 +96,19 @@ class SelfCollision:
         """Pairs whose bounding spheres come within `margin` at the current configuration."""
         if not pairs:
             return []
+        key = tuple(pairs)
+        cached = self._pair_arrays.get(key)
+        if cached is None:
+            index = np.array(pairs)
+            cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
+                                               self.radius[index].sum(axis=1))
+        index, used, radii = cached
         oMg = self.posed.geom_data.oMg
-        used = sorted({i for p in pairs for i in p})
         world = np.zeros((len(self.radius), 3))
         for i in used:
             world[i] = oMg[i].rotation @ self.center[i] + oMg[i].translation
-        index = np.array(pairs)
-        gap = np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - self.radius[index].sum(axis=1)
-        return [p for p, g in zip(pairs, gap, strict=True) if g < margin]
+        gap = np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
+        return [pairs[k] for k in np.flatnonzero(gap < margin)]
 
     def _hulls_collide(self, pair: Pair) -> bool:
         a, b = pair
@@ -115,14 +121,19 @@ class SelfCollision:
         a, b = pair
         return self.posed.witness(a, self.shape[a], b, self.shape[b])
 
-    def depth(self, pair: Pair, at_least: float = 0.0, witness: Witness | None = None) -> float:
+    def hull_distance(self, pair: Pair) -> float:
+        """Signed distance of the pair's hulls (primitives as they are) at the current configuration."""
+        a, b = pair
+        return self.posed.signed_distance(a, self.shape[a], b, self.shape[b])
+
+    def depth(self, pair: Pair, at_least: float = 0.0, hull_distance: float | None = None) -> float:
         """How far the pair overlaps (m, ≤ 0 when apart) at the current configuration.
 
         Convex shapes: coal's signed distance. With a mesh, the hull overlap bounds it from above; when that
         exceeds `at_least`, the exact shapes decide: apart → 0; separated by moving one `at_least` along
-        their contact normal → `at_least` (no deeper); else the hull overlap. `witness`: the pair's hull
-        witness at this configuration, when already measured."""
-        depth = -(witness or self.witness(pair)).distance
+        their contact normal → `at_least` (no deeper); else the hull overlap. `hull_distance`: the pair's,
+        at this configuration, when already measured."""
+        depth = -(self.hull_distance(pair) if hull_distance is None else hull_distance)
         if depth <= at_least or not (self.is_mesh[pair[0]] or self.is_mesh[pair[1]]):
             return depth
         return self._mesh_depth(pair, at_least, depth)
@@ -167,11 +178,11 @@ class SelfCollision:
         for p, bound in zip(near, clearance.bounds(near, full), strict=True):
             if bound > SLACK:
                 continue
-            witness = self.witness(p)
-            if witness.distance > 0:
-                clearance.record(p, full, witness.distance)
+            distance = self.hull_distance(p)
+            if distance > 0:
+                clearance.record(p, full, distance)
                 continue
-            d = self.depth(p, self.tolerance / 2, witness)
+            d = self.depth(p, self.tolerance / 2, distance)
             if d > self.tolerance / 2:
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
         return None
