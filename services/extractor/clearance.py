@@ -20,7 +20,7 @@ from zee.model import HandModel
 
 Pair = tuple[int, int]
 SLACK = 1e-6  # m: a certified bound must clear a threshold by this much (coal's distances are that exact)
-KEPT = 8  # measurements kept per pair: searches come back near earlier poses (paths share their start)
+KEPT = 32  # measurements kept per pair: searches come back near earlier poses (paths share their start)
 
 
 class Clearance:
