@@ -70,6 +70,7 @@ class TipGeometry:
         self._transforms = {}
         # Joint values of the current configuration, for clearance certificates (None outside the limits).
         self.full: np.ndarray | None = None
+        self.generation = 0  # counts configurations, so that what depends on one can be kept for it
 
     def _shape(self, index: int) -> coal.CollisionGeometry:
         geometry = self.hand.geom.geometryObjects[index].geometry
@@ -86,6 +87,7 @@ class TipGeometry:
             pin.forwardKinematics(self.hand.model, self.data, q)
         pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
         self._transforms: dict[int, coal.Transform3s] = {}
+        self.generation += 1
 
     def transform(self, index: int) -> coal.Transform3s:
         """coal placement of geometry `index` at the current configuration (made once per configuration)."""

@@ -62,6 +62,8 @@ class SelfCollision:
         self.radius = np.array([g.aabb_radius for g in self.exact])
         self.clearance = posed.clearance if posed.clearance is not None else Clearance(hand)
         self._distance_request = coal.DistanceRequest()
+        # World centres of the bounding spheres at the posed configuration (generation), placed when first used.
+        self._centres, self._placed, self._centres_at = np.zeros((len(objects), 3)), np.zeros(len(objects), bool), -1
         self._pair_arrays: dict[tuple[Pair, ...], tuple[np.ndarray, list[int], np.ndarray]] = {}
         self._collision_request = coal.CollisionRequest()
         self._contact_request = coal.CollisionRequest()
@@ -103,10 +105,12 @@ class SelfCollision:
             cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
                                                self.radius[index].sum(axis=1))
         index, used, radii = cached
-        oMg = self.posed.geom_data.oMg
-        world = np.zeros((len(self.radius), 3))
+        if self._centres_at != self.posed.generation:
+            self._centres_at, self._placed[:] = self.posed.generation, False
+        world, oMg = self._centres, self.posed.geom_data.oMg
         for i in used:
-            world[i] = oMg[i].rotation @ self.center[i] + oMg[i].translation
+            if not self._placed[i]:
+                world[i], self._placed[i] = oMg[i].rotation @ self.center[i] + oMg[i].translation, True
         gap = np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
         return [pairs[k] for k in np.flatnonzero(gap < margin)]
 
