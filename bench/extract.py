@@ -10,7 +10,8 @@ closer than at the open pose (judged on its own in-limit samples). A baseline pi
 The wild corpus (real descriptions as checked out: xacro, packages, no SRDF; $ZEE_HANDS_WILD) is timed the
 same way, model load and xacro expansion included, without the baseline; target: every wild hand <= 2 s.
 
-Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more.
+Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
+*_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine), with the load average.
 Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
 """
 
@@ -119,16 +120,18 @@ def wild_rows(directory: Path, repeat: int) -> dict[str, dict[str, object]]:
     """Best-of-`repeat` load + extraction time of every wild hand."""
     rows: dict[str, dict[str, object]] = {}
     for name, (urdf, srdf) in WILD_HANDS.items():
-        best = math.inf
+        best = best_cpu = math.inf
         for _ in range(repeat):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             hand = HandModel(directory / urdf, directory / srdf if srdf else None)
             loaded = time.perf_counter()
             result = extract(hand)
             elapsed = time.perf_counter() - start
+            best_cpu = min(best_cpu, time.process_time() - cpu)
             if elapsed < best:
                 best, load_s = elapsed, loaded - start
-        rows[name] = {"zee_s": round(best, 4), "load_s": round(load_s, 4), "zee_queries": result.queries,
+        rows[name] = {"zee_s": round(best, 4), "zee_cpu_s": round(best_cpu, 4), "load_s": round(load_s, 4),
+                      "zee_queries": result.queries,
                       "actions": len(result.catalog.actions), "fingers": len(hand.fingers),
                       "actuated": len(hand.actuated), "outside": len(hand.outside),
                       "zee_pinches": {k: len(v) for k, v in zee_pinches(result.catalog.actions).items()}}
@@ -157,12 +160,13 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     rows, missed = {}, []
     for name, (urdf, srdf) in hands.items():
-        best = math.inf
+        best = best_cpu = math.inf
         for _ in range(args.repeat):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             hand = HandModel(urdf, srdf)
             result = extract(hand)
             best = min(best, time.perf_counter() - start)
+            best_cpu = min(best_cpu, time.process_time() - cpu)
         ours = zee_pinches(result.catalog.actions)
         start = time.perf_counter()
         theirs, baseline_queries, check_s = baseline(hand, rng)
@@ -173,7 +177,8 @@ def main() -> int:
                 if not covered:
                     missed.append(f"{name} {kind} {'-'.join(elements)}")
         rows[name] = {
-            "zee_s": round(best, 4), "zee_queries": result.queries, "baseline_s": round(baseline_s, 4),
+            "zee_s": round(best, 4), "zee_cpu_s": round(best_cpu, 4), "zee_queries": result.queries,
+            "baseline_s": round(baseline_s, 4),
             "baseline_queries": baseline_queries, "actions": len(result.catalog.actions),
             "zee_pinches": {k: len(v) for k, v in ours.items()},
             "baseline_pinches": {k: len(v) for k, v in theirs.items()},
@@ -198,6 +203,12 @@ def main() -> int:
         "wild_max_s": max((r["zee_s"] for r in wild.values()), default=None),
         "wild_over_target": sorted(n for n, r in wild.items() if r["zee_s"] > WILD_TARGET_S),
         "wild": wild,
+        # The same figures in CPU seconds of this process: on a machine shared with other work they move far
+        # less than wall time (the targets are wall time on a quiet machine).
+        "svh_cpu_s": rows["schunk"]["zee_cpu_s"],
+        "corpus_cpu_s": round(sum(rows[n]["zee_cpu_s"] for n in corpus), 4),
+        "wild_max_cpu_s": max((r["zee_cpu_s"] for r in wild.values()), default=None),
+        "load_average": [round(x, 2) for x in os.getloadavg()],
     }
     print(json.dumps(figures))
     return 0

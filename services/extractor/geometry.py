@@ -17,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
-from services.extractor.clearance import SLACK, Clearance
+from services.extractor.clearance import SLACK
 from zee.model import HandModel
 
 
@@ -47,10 +47,8 @@ def _skew(r: np.ndarray) -> np.ndarray:
 class TipGeometry:
     """Fingertip shapes of one hand, posed at a configuration by `set_configuration`."""
 
-    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE,
-                 clearance: Clearance | None = None) -> None:
+    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE) -> None:
         self.hand = hand
-        self.clearance = clearance
         self.exact = exact
         self.tolerance = tolerance
         self.data = hand.model.createData()

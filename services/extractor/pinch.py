@@ -22,7 +22,6 @@ from itertools import combinations
 
 import numpy as np
 
-from services.extractor.clearance import Clearance
 from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, TipGeometry, Witness
 from services.extractor.selfcollision import Block, Pair, SelfCollision
 from zee.model import HandModel
@@ -62,9 +61,8 @@ class PinchSearch:
                  self_collision: bool = True) -> None:
         self.hand = hand
         self.tolerance = tolerance
-        clearance = Clearance(hand)  # one for both: a certificate holds for the exact shapes
-        self.hull = TipGeometry(hand, exact=False, tolerance=tolerance, clearance=clearance)
-        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance, clearance=clearance)
+        self.hull = TipGeometry(hand, exact=False, tolerance=tolerance)
+        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance)
         self.collision = SelfCollision(self.hull) if self_collision else None
         self.open = hand.open_q.copy()
         self.blocked: Block | None = None  # what stopped the last search that found nothing

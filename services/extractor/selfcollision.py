@@ -9,8 +9,9 @@ hulls (coal gives a penetration depth for convex pairs, none for mesh–mesh). A
 concave mesh does not, so where a pair with a mesh overlaps on hulls the exact meshes decide: no collision
 means no overlap, and meshes that come apart when one moves by the allowed depth along their contact
 normal are no deeper than that.
-A bounding-sphere test skips pairs that are far apart. A pair blocks a motion when it overlaps by more than
-half the tolerance: the half left keeps every stored pose inside the tolerance.
+A bounding-sphere test skips pairs that are far apart, and a clearance certificate (clearance.py) pairs that
+an earlier distance shows cannot have come into contact since. A pair blocks a motion when it overlaps by
+more than half the tolerance: the half left keeps every stored pose inside the tolerance.
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ class SelfCollision:
             g.computeLocalAABB()
         self.center = np.array([g.aabb_center for g in self.exact]).reshape(-1, 3)
         self.radius = np.array([g.aabb_radius for g in self.exact])
-        self.clearance = posed.clearance if posed.clearance is not None else Clearance(hand)
+        self.clearance = Clearance(hand)
         self._distance_request = coal.DistanceRequest()
         # World centres of the bounding spheres at the posed configuration (generation), placed when first used.
         self._centres, self._placed, self._centres_at = np.zeros((len(objects), 3)), np.zeros(len(objects), bool), -1
