@@ -9,6 +9,7 @@ from itertools import pairwise
 import msgspec
 import numpy as np
 import pytest
+from conftest import catalog
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -32,7 +33,7 @@ from zee.model import HandModel
 @cache
 def five() -> tuple[HandModel, HandInfo, ActionCatalog]:
     hand = HandModel(*bundled()["five_finger"])
-    return hand, hand.info("ff"), extract(hand, "ff").catalog
+    return hand, hand.info("ff"), catalog("bundled:five_finger", "ff")
 
 
 def state(controller: HandController, positions: np.ndarray, stalled: list[str] = ()) -> HandState:  # type: ignore[assignment]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 import threading
 from collections import Counter
@@ -198,6 +199,9 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
+EXTRACTION_TIMEOUT = 3600.0  # s, a hung extractor; a failed one is reported when it exits
+
+
 def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
     hand, source, options = hand_source
     if args.sim == "mujoco":
@@ -227,6 +231,10 @@ def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str,
     logs = f"; logs in {stack.log_dir} (-v shows them here)" if stack.log_dir else ""
     stderr.print(f"starting extractor, commander and {hal} for [bold]{hand}[/] on {bus.loopback(stack.port)} "
                  f"(catalogs and custom actions in {catalogs}{logs}) ...")
+    # The first extraction of a big hand takes minutes on a busy machine: no deadline while the extractor
+    # process runs (wait_ready raises as soon as it exits), the usual one for the services after it.
+    with stderr.status(f"extracting the primitives of {hand} (once: the catalog is kept in {catalogs})"):
+        stack.wait_ready(hand, timeout=EXTRACTION_TIMEOUT, services=("extractor",))
     stack.wait_ready(hand, timeout=60)
     if args.hal == "robotiq-emulator":
         stack.wait_controllable(hand, timeout=60)  # the gripper activates first
@@ -249,7 +257,8 @@ def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
         with bus.open_session(probe) as session:
             settle(session, timeout=1.0)
             alive = [s for s in ("extractor", "commander", "hal")
-                     if session.info.peers_zid() and wait_alive(session, keys.alive(s), 0.3)]
+                     if (session.info.peers_zid() or session.info.routers_zid())  # zee up's seed is a router
+                     and wait_alive(session, keys.alive(s), 0.3)]
     except zenoh.ZError:
         return exc
     if not alive:
@@ -314,8 +323,13 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         return _print_result(result, time.monotonic() - start)
 
 
-def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
-    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open."""
+DEMO_APERTURE = 0.02  # m
+
+
+def demo_goals(catalog: ActionListing, open_gaps: dict[tuple[str, ...], float] | None = None) -> list[GraspGoal]:
+    """A short tour of a hand: every trig, one of each other primitive, a pinch by aperture, then open.
+    The pinch goes to 20 mm, or to half its open gap (`open_gaps`: elements -> metres) where the tips open
+    less than that (LEAP's index-middle pinch opens to 10 mm)."""
     goals: list[GraspGoal] = []
     seen: set[str] = set()
     for action in catalog.actions:
@@ -323,9 +337,22 @@ def demo_goals(catalog: ActionListing) -> list[GraspGoal]:
             seen.add(action.name)
             goals.append(GraspGoal(action.name, action.elements, closure=100.0))
             if action.kind == "pinch_tight":
-                goals.append(GraspGoal(action.name, action.elements, aperture=0.02))
+                gap = (open_gaps or {}).get(tuple(action.elements), math.inf)
+                aperture = DEMO_APERTURE if gap > DEMO_APERTURE else round(gap / 2, 4)
+                goals.append(GraspGoal(action.name, action.elements, aperture=aperture))
             goals.append(GraspGoal(action.name, action.elements, closure=0.0))
     return goals
+
+
+def _open_gaps(catalogs: Path, hand: str) -> dict[tuple[str, ...], float]:
+    """elements -> tip distance at the open pose, for the tight pinches of the catalog the extractor wrote."""
+    from zee.catalog_io import catalog_paths, read_catalog
+
+    try:
+        catalog = read_catalog(catalog_paths(catalogs, hand)[1])
+    except ZeeError:
+        return {}
+    return {tuple(a.elements): max(a.aperture.aperture) for a in catalog.actions if isinstance(a, PinchTight)}
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -346,7 +373,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 for column in ("goal", "result", "seconds"):
                     table.add_column(column)
                 failures = 0
-                goals = demo_goals(client.actions())
+                catalogs = Path(args.catalogs) if args.catalogs else default_catalog_dir()
+                goals = demo_goals(client.actions(), _open_gaps(catalogs, hand))
                 with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                               console=stderr, transient=True) as progress:
                     task = progress.add_task("grasps", total=len(goals))
@@ -638,8 +666,13 @@ def build_parser() -> argparse.ArgumentParser:
         importlib.import_module(module).add_commands(sub)
 
     p = sub.add_parser("hands", help="list the bundled hand descriptions")
-    p.set_defaults(run=lambda args: (stdout.print("\n".join(f"{n}: {u}" for n, (u, _) in bundled().items())), 0)[1])
+    p.set_defaults(run=cmd_hands)
     return parser
+
+
+def cmd_hands(args: argparse.Namespace) -> int:
+    stdout.print("\n".join(f"{name}: {urdf}" for name, (urdf, _) in bundled().items()))
+    return EXIT_OK
 
 
 def main(argv: Sequence[str] | None = None) -> int:
