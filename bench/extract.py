@@ -11,7 +11,8 @@ The wild corpus (real descriptions as checked out: xacro, packages, no SRDF; $ZE
 same way, model load and xacro expansion included, without the baseline; target: every wild hand <= 2 s.
 
 Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
-*_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine), with the load average.
+*_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine); cpus, loadavg_start and
+loadavg_end say how busy the machine was.
 Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
 """
 
@@ -32,6 +33,7 @@ import pinocchio as pin
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._load import MachineLoad  # noqa: E402
 from schemas import MultiPinchTight, PinchLoose, PinchTight  # noqa: E402
 from services.extractor.extract import extract  # noqa: E402
 from zee.hands import bundled  # noqa: E402
@@ -151,6 +153,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
+    load = MachineLoad()
     if not args.hands.is_dir():
         print(f"hand corpus not found at {args.hands} (set ZEE_HANDS)", file=sys.stderr)
         return 2
@@ -208,7 +211,7 @@ def main() -> int:
         "svh_cpu_s": rows["schunk"]["zee_cpu_s"],
         "corpus_cpu_s": round(sum(rows[n]["zee_cpu_s"] for n in corpus), 4),
         "wild_max_cpu_s": max((r["zee_cpu_s"] for r in wild.values()), default=None),
-        "load_average": [round(x, 2) for x in os.getloadavg()],
+        **load.report(),
     }
     print(json.dumps(figures))
     return 0
