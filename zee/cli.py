@@ -481,7 +481,15 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 # Modules that add their own subcommands (each has `add_commands(subparsers)`).
-PLUGGED_COMMANDS = ("zee.log.cli", "zee.render", "zee.viewer", "zee.router", "zee.fleet")
+# The modules that add commands of their own, and those commands: a command imports only its own module, as
+# their imports (numpy, mcap, viser, ...) cost a fresh `zee grasp` process twice its own start-up.
+PLUGGED_COMMANDS = {
+    "zee.log.cli": ("record", "replay", "log"),
+    "zee.render": ("render",),
+    "zee.viewer": ("view",),
+    "zee.router": ("router",),
+    "zee.fleet": ("ls", "health"),
+}
 
 SERVICES = {
     "extractor": ("services.extractor.service", "serve hand models and catalogs on Zenoh"),
@@ -514,7 +522,9 @@ def version() -> str:
         return "unknown (not installed)"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Every command's parser, or, given the ``command`` to run, the built-in ones and only that command's
+    plugged module (any word that is no command gets them all, for argparse to list)."""
     parser = argparse.ArgumentParser(
         prog="zee",
         description="zee: hardware-agnostic control of robotic grippers and hands. Extract the primitive "
@@ -654,11 +664,14 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("arguments", nargs=argparse.REMAINDER, help="see `zee %(prog)s --help`")
         p.set_defaults(run=cmd_service)
 
-    for module in PLUGGED_COMMANDS:
+    plugged = [m for m, commands in PLUGGED_COMMANDS.items() if command is None or command in commands]
+    for module in plugged:
         importlib.import_module(module).add_commands(sub)
 
     p = sub.add_parser("hands", help="list the bundled hand descriptions")
     p.set_defaults(run=lambda args: (stdout.print("\n".join(f"{n}: {u}" for n, (u, _) in bundled().items())), 0)[1])
+    if command is not None and command not in sub.choices:
+        return build_parser()
     return parser
 
 
@@ -668,7 +681,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
             return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
-        parser = build_parser()
+        parser = build_parser(argv[0] if argv and not argv[0].startswith("-") else None)
         args = parser.parse_args(argv)
         if args.command is None:
             parser.print_help()
