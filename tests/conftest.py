@@ -23,6 +23,7 @@ from _pytest.mark import ParameterSet
 from schemas import ActionCatalog
 from services.extractor.extract import Extraction, extract
 from zee import bus, credentials
+from zee.catalog_io import write_catalog
 from zee.hands import bundled
 from zee.model import HandModel
 
@@ -127,6 +128,15 @@ def catalog(name: str, hand_id: str | None = None) -> ActionCatalog:
     an id changes nothing but the catalog's ``hand``."""
     own = msgspec.msgpack.decode(msgspec.msgpack.encode(extraction(name).catalog), type=ActionCatalog)
     return own if hand_id is None else msgspec.structs.replace(own, hand=hand_id)
+
+
+def seeded_catalogs(directory: Path, hands: dict[str, str]) -> Path:
+    """``directory`` holding the cached catalog of each hand (hand id -> corpus or ``bundled:`` name), as an
+    extractor started with ``--catalogs directory`` writes it and then reads it instead of extracting again:
+    a big hand's extraction is paid once per test session, not once per service that serves it."""
+    for hand_id, name in hands.items():
+        write_catalog(catalog(name, hand_id), directory)
+    return directory
 
 
 ALL_HANDS = CORPUS_HANDS + [f"bundled:{n}" for n in bundled()]

@@ -10,7 +10,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
-from conftest import catalog, corpus_files, load_hand
+from conftest import catalog, corpus_files, load_hand, seeded_catalogs
 
 from schemas import ActionCatalog, HandInfo
 from schemas.catalog import Composed, InnerAction, TimedStep, Trig
@@ -203,7 +203,7 @@ def test_runtime_definition_service_in_order(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def showcase(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """SVH and HERI II on dummy HALs; SVH's sequence from a definition file, HERI's defined at run time."""
-    catalogs = tmp_path_factory.mktemp("catalogs")
+    catalogs = seeded_catalogs(tmp_path_factory.mktemp("catalogs"), {"svh": "schunk", "heri": "heri_II"})
     svh_urdf, svh_srdf = corpus_files("schunk")
     heri_urdf, heri_srdf = corpus_files("heri_II")
     write_definitions(definitions_path(catalogs, "svh"), [

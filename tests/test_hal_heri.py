@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import zenoh
 import zmq
-from conftest import CORPUS, eventually
+from conftest import CORPUS, eventually, seeded_catalogs
 from statewatch import StateWatch
 
 from schemas import ActionCatalog
@@ -683,7 +683,8 @@ def test_end_to_end_every_trig_and_a_blocked_motor(tmp_path: Path, zsession: tup
         spawn(
             tmp_path,
             "extractor",
-            ["-m", "services.extractor.service", f"{HAND}={URDF},{SRDF}", f"{blocked_hand}={URDF},{SRDF}"],
+            ["-m", "services.extractor.service", f"{HAND}={URDF},{SRDF}", f"{blocked_hand}={URDF},{SRDF}",
+             "--catalogs", str(seeded_catalogs(tmp_path / "catalogs", {HAND: "heri_II", blocked_hand: "heri_II"}))],
             env,
         ),
         spawn(tmp_path, "commander", ["-m", "services.commander.service"], env),

@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
-from conftest import corpus_files
+from conftest import corpus_files, seeded_catalogs
 
 from schemas.messages import ErrorCode, GoalStatus, GraspGoal, HandState
 from schemas.sim import BaseMove, SimStatus, StatusRequest
@@ -42,7 +42,8 @@ def source(hand: str, files: tuple[Path, Path]) -> str:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    catalogs = tmp_path_factory.mktemp("catalogs")
+    catalogs = seeded_catalogs(tmp_path_factory.mktemp("catalogs"),
+                               {"ffa": "bundled:five_finger", "ffb": "bundled:five_finger", "heri": "heri_II"})
     for hand in ("ffa", "ffb"):
         (catalogs / f"{hand}.actions.yaml").write_text(yaml.safe_dump({"actions": [POWER]}))
     hands = [source("ffa", FIVE), source("ffb", FIVE), source("grip", GRIPPER)]

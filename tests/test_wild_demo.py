@@ -8,9 +8,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from wildhands import ROOT, wild_files, wild_model
+from wildhands import ROOT, wild_extraction, wild_files, wild_model
 
 from zee import bus
+from zee.catalog_io import write_catalog
 from zee.logtools import decode, iter_log, recorded_setpoints
 
 pytestmark = pytest.mark.process
@@ -21,8 +22,12 @@ HANDS = {"panda": "panda", "shadow": "shadowhand_motor", "robotiq_2f85": "roboti
 
 def demo(name: str, tmp_path: Path, *extra: str) -> subprocess.CompletedProcess[str]:
     urdf, srdf = wild_files(name)
+    catalogs = tmp_path / "catalogs"
+    # The test session's extraction, which the demo's extractor reads instead of extracting again (it still
+    # loads the description and checks the catalog was extracted from exactly these files).
+    write_catalog(wild_extraction(name).catalog, catalogs)
     argv = [sys.executable, "-m", "zee.cli", "demo", str(urdf), *([str(srdf)] if srdf else []),
-            "--port", str(bus.free_port()), "--catalogs", str(tmp_path / "catalogs"), *extra]
+            "--port", str(bus.free_port()), "--catalogs", str(catalogs), *extra]
     return subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
 
 
