@@ -84,11 +84,13 @@ def test_catalog_round_trip_is_exact(tmp_path: Path) -> None:
 @pytest.mark.process
 def test_two_runs_write_byte_identical_files(tmp_path: Path) -> None:
     urdf, srdf = corpus_files("schunk")
+    runs = {out: subprocess.Popen([sys.executable, "-m", "zee.cli", "extract", str(urdf), str(srdf), "-o", str(out),
+                                   "-q"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            for out in (tmp_path / "a", tmp_path / "b")}  # side by side: two processes share nothing
     outputs = []
-    for run in ("a", "b"):
-        out = tmp_path / run
-        subprocess.run([sys.executable, "-m", "zee.cli", "extract", str(urdf), str(srdf), "-o", str(out), "-q"],
-                       check=True, capture_output=True, timeout=120)
+    for out, run in runs.items():
+        _, err = run.communicate(timeout=240)
+        assert run.returncode == 0, err.decode()
         outputs.append({p.name: p.read_bytes() for p in sorted(out.iterdir())})
     assert outputs[0] == outputs[1] and len(outputs[0]) == 2
 
