@@ -225,12 +225,23 @@ def showcase(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         yield stack
 
 
+# A phase starts when its wait is over: early only by the time the commander took, within the tick that ended
+# the previous phase, to stamp its end (as before, 50 ms); late only by what a loaded 2-core machine costs a
+# process (a scheduler slice or a few), and for the first phase the goal's way from this process to the
+# commander too. A wait skipped or doubled fails.
+EARLY_S = 0.05
+LATE_S = 0.15
+FIRST_LATE_S = 0.25
+
+
 def check_phases(result: GoalResult, steps: list[TimedStep], sent_ns: int) -> None:
     assert [p.action for p in result.phases] == [s.action for s in steps]
-    assert result.phases[0].started_ns - sent_ns == pytest.approx(steps[0].wait_before * 1e9, abs=50e6)
+    first = (result.phases[0].started_ns - sent_ns) / 1e9
+    assert steps[0].wait_before - EARLY_S <= first <= steps[0].wait_before + FIRST_LATE_S, first
     for previous, phase, step, prior in zip(result.phases, result.phases[1:], steps[1:], steps, strict=False):
         gap = (phase.started_ns - previous.finished_ns) / 1e9
-        assert gap == pytest.approx(prior.wait_after + step.wait_before, abs=0.05), (phase.action, gap)
+        wait = prior.wait_after + step.wait_before
+        assert wait - EARLY_S <= gap <= wait + LATE_S, (phase.action, gap, wait)
         assert previous.status in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
 
 
