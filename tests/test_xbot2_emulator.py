@@ -263,7 +263,9 @@ def test_tcp_services_v3b(tmp_path: Path) -> None:
         reply = w.decode_reply(raw_service(emu.endpoints.service, b"{[ not yaml") or b"")
         assert not reply.success and "invalid request" in reply.message
         for hostile in (b"[" * 50_000, b"type: " + b"x" * 200_000, b"\xff\xfe\x00", b"- [a]\n"):
-            reply = w.decode_reply(raw_service(emu.endpoints.service, hostile) or b"")
+            # What is asserted is the refusal, not its speed: rejecting 50 000 nested "[" costs PyYAML ~1 s, and
+            # well over the 2 s default on a loaded 2-core machine.
+            reply = w.decode_reply(raw_service(emu.endpoints.service, hostile, timeout_ms=20_000) or b"")
             assert not reply.success
         assert client.get_health().is_healthy()  # the REP socket is still usable
 
