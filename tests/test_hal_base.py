@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import eventually
+from metronome import Metronome
 
 from schemas.messages import Fault, FaultCode, HalInfo, HandState, JointSetpoint, encode
 from zee import bus
@@ -237,23 +238,31 @@ def runner(hal: FollowerHal, port: int, client: Client) -> Iterator[HalRunner]:
 def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
     assert hal.opened
     start_seq = client.last().seq
-    time.sleep(2.0)
+    with Metronome(hal.rate_hz, 2.0) as bare:
+        time.sleep(2.0)  # the window
+        pace = bare.pace()
     states = client.since(start_seq)
     seqs = [s.seq for s in states]
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gaps or reordering in the state stream"
     span_s = (states[-1].stamp_ns - states[0].stamp_ns) / 1e9
     rate = (len(states) - 1) / span_s
-    assert 475 < rate < 525, rate
     assert all(s.hand == HAND and s.names == ["j1", "j2"] and not s.faults for s in states)
     st = runner.stats()
     print(
         f"state rate received {rate:.1f} Hz; loop {st.rate_hz:.1f} Hz, period jitter p50 {st.jitter_p50_us:.0f} us "
         f"p99 {st.jitter_p99_us:.0f} us max {st.jitter_max_us:.0f} us, work p99 {st.work_p99_us:.0f} us, "
-        f"overruns {st.overruns}"
+        f"overruns {st.overruns}; a bare loop meanwhile: {pace}"
     )
-    # Absolute deadlines keep the mean rate exact; only overruns (a busy host) drop cycles.
-    assert 490 < st.rate_hz < 505
-    assert st.jitter_p50_us < 250 and st.jitter_p99_us < 5000  # sleep-based, on two shared cores
+    assert rate < 525 and st.rate_hz < 505  # never faster than asked
+    # Absolute deadlines keep the mean rate exact; only overruns (a cycle over a period late, which a busy host
+    # causes: the loop then skips the ticks it missed) drop cycles. So: the exact rate where the loop had none,
+    # and in any case no more than 5 % below a bare loop of the same schedule in the same window.
+    if st.overruns == 0:
+        assert st.rate_hz > 490 and rate > 475, rate
+    assert rate > 0.95 * pace.rate_hz and st.rate_hz > 0.95 * pace.rate_hz, (rate, st.rate_hz, pace)
+    # Sleep-based, on two shared cores: no worse than a bare loop of the same schedule in the same window.
+    assert st.jitter_p50_us < max(250, 3 * pace.jitter_p50_us)
+    assert st.jitter_p99_us < max(5000, 3 * pace.jitter_p99_us)
     runner.stop()
     assert hal.closed
 
