@@ -199,6 +199,9 @@ def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
+EXTRACTION_TIMEOUT = 3600.0  # s, a hung extractor; a failed one is reported when it exits
+
+
 def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str, str, HandOptions]) -> str:
     hand, source, options = hand_source
     if args.sim == "mujoco":
@@ -228,6 +231,10 @@ def _start_stack(stack: Stack, args: argparse.Namespace, hand_source: tuple[str,
     logs = f"; logs in {stack.log_dir} (-v shows them here)" if stack.log_dir else ""
     stderr.print(f"starting extractor, commander and {hal} for [bold]{hand}[/] on {bus.loopback(stack.port)} "
                  f"(catalogs and custom actions in {catalogs}{logs}) ...")
+    # The first extraction of a big hand takes minutes on a busy machine: no deadline while the extractor
+    # process runs (wait_ready raises as soon as it exits), the usual one for the services after it.
+    with stderr.status(f"extracting the primitives of {hand} (once: the catalog is kept in {catalogs})"):
+        stack.wait_ready(hand, timeout=EXTRACTION_TIMEOUT, services=("extractor",))
     stack.wait_ready(hand, timeout=60)
     if args.hal == "robotiq-emulator":
         stack.wait_controllable(hand, timeout=60)  # the gripper activates first
@@ -250,7 +257,8 @@ def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
         with bus.open_session(probe) as session:
             settle(session, timeout=1.0)
             alive = [s for s in ("extractor", "commander", "hal")
-                     if session.info.peers_zid() and wait_alive(session, keys.alive(s), 0.3)]
+                     if (session.info.peers_zid() or session.info.routers_zid())  # zee up's seed is a router
+                     and wait_alive(session, keys.alive(s), 0.3)]
     except zenoh.ZError:
         return exc
     if not alive:
@@ -669,10 +677,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         importlib.import_module(module).add_commands(sub)
 
     p = sub.add_parser("hands", help="list the bundled hand descriptions")
-    p.set_defaults(run=lambda args: (stdout.print("\n".join(f"{n}: {u}" for n, (u, _) in bundled().items())), 0)[1])
+    p.set_defaults(run=cmd_hands)
     if command is not None and command not in sub.choices:
         return build_parser()
     return parser
+
+
+def cmd_hands(args: argparse.Namespace) -> int:
+    stdout.print("\n".join(f"{name}: {urdf}" for name, (urdf, _) in bundled().items()))
+    return EXIT_OK
 
 
 def main(argv: Sequence[str] | None = None) -> int:
