@@ -87,6 +87,7 @@ class Recorder:
         self._lock = threading.RLock()
         self._queue: deque[tuple[int, zenoh.Sample, int, int]] = deque()  # (tag, sample, receive ns, queued bytes)
         self._queued_bytes = 0
+        self._accepting = False  # False once a recording ends: a callback already running when it did drops its sample
         self.dropped = 0
         # Taken by every callback for a few statements: bytes accounting, and receive stamps in queue order (so a
         # log's times never go backwards, whichever Zenoh thread delivered a sample).
@@ -125,7 +126,7 @@ class Recorder:
             # Runs on a Zenoh thread: stamp, enqueue, return. Never blocks on the writer, never raises.
             size = len(sample.payload) + QUEUE_ITEM_BYTES
             with lock:
-                if len(queue) >= limit or self._queued_bytes + size > byte_limit:
+                if len(queue) >= limit or self._queued_bytes + size > byte_limit or not self._accepting:
                     self.dropped += 1
                     return
                 self._queued_bytes += size
@@ -133,12 +134,15 @@ class Recorder:
 
         return callback
 
-    def _discard_queue(self) -> None:
-        """Drop what is queued (counted in ``dropped``)."""
+    def _discard_queue(self, *, accepting: bool) -> None:
+        """Drop what is queued (counted in ``dropped``); from now on, take samples or not. Undeclaring a subscriber
+        does not wait for its callbacks that are running: without ``accepting`` False, one could queue a sample
+        after this, which no writer would take."""
         with self._queue_lock:
             self.dropped += len(self._queue)
             self._queue.clear()
             self._queued_bytes = 0
+            self._accepting = accepting
 
     def _undeclare_subscribers(self) -> None:
         with self._subs_lock:
@@ -180,7 +184,7 @@ class Recorder:
             else:
                 path = free_path(self.directory / default_file_name())
             self._writer = LogWriter(path, space=self.space, options=self.options)
-            self._discard_queue()
+            self._discard_queue(accepting=True)
             self.dropped = 0
             self.queue_max = 0
             self.stopped_reason = None
@@ -230,7 +234,7 @@ class Recorder:
                     self.last_error = f"the writer did not finish {writer.path} within {drain_s + FINISH_S:g} s"
                     log.error("%s; leaving it unfinished (readable up to its last complete chunk)", self.last_error)
                 self._thread = None
-            self._discard_queue()
+            self._discard_queue(accepting=False)
             self._keys.close()
             self._last, self._writer = writer, None
             log.info("stopped in %.2f s; %d messages in %s", time.monotonic() - t0, writer.messages,
@@ -342,7 +346,7 @@ class Recorder:
                                "complete chunk")
         log.error("%s", self.stopped_reason)
         self._undeclare_subscribers()
-        self._discard_queue()
+        self._discard_queue(accepting=False)
         writer.abandon()
 
     def _tick(self, writer: LogWriter) -> OSError | None:
