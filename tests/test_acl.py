@@ -27,6 +27,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from conftest import eventually
 
 from schemas.custom import Defined, DefinitionRequest, Described, DescribeRequest
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint
@@ -485,3 +486,28 @@ def test_the_embedded_mesh_runs_under_its_roles(embedded: Stack) -> None:
         keys = bus.KeySpace().hand(HAND)
         described = bus.call(operator, keys.rpc("describe"), DescribeRequest("trig"), Described, timeout=10)
         assert described.actions
+
+
+def test_a_hal_started_by_hand_joins_the_embedded_mesh_as_a_hal(embedded: Stack, tmp_path: Path) -> None:
+    # `zee hal-dummy` presents the `hal` user (a HAL of any hand) unless ZEE_USER says otherwise: it may serve
+    # a hand the seed was not told about, and nothing else (the matrix above).
+    assert [access.role_of(m) for m in ("services.hal_dummy.service", "services.hal_robotiq.service",
+                                        "services.commander.service", "services.extractor.service",
+                                        "zee.recorder", "zee.cli")] == [
+        access.HAL, access.HAL, access.COMMANDER, access.EXTRACTOR, access.RECORDER, access.OWNER]
+    env = {k: v for k, v in os.environ.items()
+           if k not in (bus.ENV_CONNECT, bus.ENV_MODE, bus.ENV_LISTEN, bus.ENV_AUTH, credentials.ENV_USER)}
+    with open(tmp_path / "hal.log", "ab") as log:
+        hal = subprocess.Popen([sys.executable, "-m", "zee.cli", "hal-dummy", f"{NOBODY}={FILES[0]},{FILES[1]}",
+                                "--port", str(embedded.port)], env=env, stdout=log, stderr=log)
+    try:
+        embedded.wait_ready(NOBODY, 60, services=("hal",))
+        assert embedded.session is not None
+        states = States(embedded.session, NOBODY)
+        try:
+            assert eventually(lambda: states.count > 10, 10), (tmp_path / "hal.log").read_text()[-2000:]
+        finally:
+            states.close()
+    finally:
+        hal.terminate()
+        hal.wait(10)

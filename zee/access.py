@@ -12,8 +12,9 @@ router enforcing it on every session (:class:`zee.stack.Stack`). Each Zenoh user
 
 Every role reads everything (subscribe, presence, models, catalogs, results). Puts are allowed on these
 keys only, so nobody fills the recorder's disk with made-up keys. The embedded mesh adds ``hal`` (a HAL of
-any hand, for hands its seed was not told about) and ``zee``, the installation's owner, allowed
-everything: standalone services and tools (``zee replay``, ``zee record``) present it.
+any hand, for hands its seed was not told about; what ``zee hal-dummy`` and the other HALs present when
+started by hand) and ``zee``, the installation's owner, allowed everything: tools such as ``zee replay``
+and ``zee view`` present it.
 
 Rules match a key expression when the rule's expression includes it; ``**`` never matches a chunk
 starting with ``@``, so the ``@adv`` keys of latched publishers (zenoh-ext) and ``@recorder`` are listed.
@@ -34,6 +35,7 @@ __all__ = [
     "ROLES",
     "access_control",
     "hal_user",
+    "role_of",
 ]
 
 OWNER = "zee"
@@ -46,6 +48,14 @@ ROLES = (OWNER, OPERATOR, COMMANDER, EXTRACTOR, RECORDER, HAL)  # the users ever
 
 _ALL_MESSAGES = ["put", "delete", "declare_subscriber", "declare_queryable", "query", "reply",
                  "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]
+
+
+def role_of(module: str) -> str:
+    """The user a service module presents when nothing says otherwise (a HAL of any hand for a HAL)."""
+    if module.startswith("services.hal_") and module.endswith(".service"):
+        return HAL
+    return {"services.extractor.service": EXTRACTOR, "services.commander.service": COMMANDER,
+            "zee.recorder": RECORDER}.get(module, OWNER)
 
 
 def hal_user(hand: str) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 import threading
 from collections import Counter
@@ -21,7 +22,7 @@ from rich.table import Table
 from schemas import ActionCatalog, MultiPinchTight, PinchLoose, PinchTight, SingleJointMultipleTips
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE, ActionListing
 from schemas.messages import GoalResult, GoalStatus, GraspGoal
-from zee import bus
+from zee import access, bus, credentials
 from zee.cliargs import (
     add_session_arguments,
     console,
@@ -675,6 +676,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
+            os.environ.setdefault(credentials.ENV_USER, access.role_of(SERVICES[argv[0]][0]))  # its role's user
             return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
         parser = build_parser()
         args = parser.parse_args(argv)

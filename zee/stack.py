@@ -114,10 +114,11 @@ class Stack:
         hand = hand.partition("=")[0]
         return access.hal_user(hand) if hand in self.hands else access.HAL
 
-    def add(self, name: str, module: str, args: Sequence[str] = (), user: str = access.OWNER) -> Service:
+    def add(self, name: str, module: str, args: Sequence[str] = (), user: str | None = None) -> Service:
         """Start `python -m module args` as service `name` (replacing a stopped one of that name), presenting
-        ``user`` to the seed (its role)."""
+        ``user`` to the seed (default: the role of ``module``, :func:`zee.access.role_of`)."""
         self._check_stop()  # nothing new starts once a stop was asked for
+        user = user or access.role_of(module)
         service = Service(name, module, list(args), user)
         command = [sys.executable, "-m", "zee.lifecycle", module, *service.args]
         env = self.child_env(user)
@@ -140,11 +141,10 @@ class Stack:
                   options: Sequence[str] = ()) -> Service:
         """`options`: more arguments for the service (e.g. the hand-input options)."""
         options = [*(["--catalogs", str(catalogs)] if catalogs else []), *options]
-        return self.add(name, "services.extractor.service", [*hands, *options], access.EXTRACTOR)
+        return self.add(name, "services.extractor.service", [*hands, *options])
 
     def commander(self, name: str = "commander", *, rt_priority: int = 0) -> Service:
-        return self.add(name, "services.commander.service", ["--rt-priority", str(rt_priority)] if rt_priority else [],
-                        access.COMMANDER)
+        return self.add(name, "services.commander.service", ["--rt-priority", str(rt_priority)] if rt_priority else [])
 
     def hal_dummy(self, hand: str, *, obstacle: str | None = None, rate: float | None = None,
                   name: str | None = None, options: Sequence[str] = ()) -> Service:
@@ -176,7 +176,7 @@ class Stack:
 
     def recorder(self, output: Path, name: str = "recorder", timeout: float = 20.0) -> Service:
         """Record all traffic to `output` (a .mcap file or a directory); returns once it records."""
-        service = self.add(name, "zee.recorder", ["record", "-o", str(output)], access.RECORDER)
+        service = self.add(name, "zee.recorder", ["record", "-o", str(output)])
         assert self.session is not None
         deadline = time.monotonic() + timeout
         while not list(self.session.get(bus.KeySpace().recorder("status"), timeout=0.5)):
