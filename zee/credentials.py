@@ -5,8 +5,8 @@ On first use a random password per user is generated into ``<config dir>/credent
 ``transport.auth.usrpwd`` dictionary file, so the same file is what every embedded session presents and
 what the seed checks others against. The users are the roles of :mod:`zee.access` (``zee``, the
 owner, and ``operator``, ``commander``, ``extractor``, ``recorder``, ``hal``); `zee up` adds
-``hal-<hand>`` for its hands. A process presents ``$ZEE_USER`` (which `zee up` sets for each service it
-starts), else the owner; client commands present ``operator``. The config dir is ``$ZEE_CONFIG_DIR``,
+``hal-<hand>`` for its hands. A process presents ``$ZEE_USER`` (which `zee up` and the service commands
+set to the service's role), else the owner; client commands present ``operator``. The config dir is ``$ZEE_CONFIG_DIR``,
 else ``$XDG_CONFIG_HOME/zee``, else ``~/.config/zee``. Another local user cannot read the file, so
 their processes cannot join.
 
