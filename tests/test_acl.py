@@ -27,7 +27,7 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
-from conftest import eventually
+from statewatch import StateWatch
 
 from schemas.custom import Defined, DefinitionRequest, Described, DescribeRequest
 from schemas.messages import GoalStatus, GraspGoal, HandState, JointSetpoint
@@ -40,7 +40,7 @@ from zee.model import HandModel
 from zee.router import RouterProcess, client_env
 from zee.stack import Stack
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.process, pytest.mark.timeout(90)]
 
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
@@ -124,26 +124,6 @@ class WitnessHal(DummyHal):
         super().move(ref)
 
 
-class States:
-    """The latest HandState of one hand, as some session receives it."""
-
-    def __init__(self, session: zenoh.Session, hand: str) -> None:
-        self.count = 0
-        self.latest: HandState | None = None
-        self._sub = bus.TypedSubscriber(session, bus.KeySpace().hand(hand).state, HandState, self._on)
-
-    def _on(self, state: HandState, _sample: zenoh.Sample) -> None:
-        self.count += 1
-        self.latest = state
-
-    def position(self) -> np.ndarray:
-        assert self.latest is not None
-        return np.array(self.latest.position)
-
-    def close(self) -> None:
-        self._sub.close()
-
-
 @pytest.fixture(scope="module")
 def deployment(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Deployment]:
     d = Deployment(tmp_path_factory.mktemp("acl"))
@@ -189,11 +169,9 @@ def flood(session: zenoh.Session, key: str, messages: list[object], seconds: flo
 
 def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployment, hal: HalRunner,
                                                             operator: zenoh.Session) -> None:
-    states = States(operator, HAND)
+    states = StateWatch(operator, HAND)
     try:
-        time.sleep(0.3)
-        assert states.count > 0, "the operator session receives nothing at all"
-        before = states.position()
+        before = np.array(states.fresh(5).position)  # the operator session receives states
         # Fully valid set-points (every joint to its upper limit, a goal id of their own): only the
         # policy can stop them. The commander streams holding set-points meanwhile, so the HAL's
         # applied count grows anyway; the goal ids that reached move() tell whose were applied.
@@ -201,17 +179,14 @@ def test_setpoints_from_a_non_commander_never_reach_the_hal(deployment: Deployme
         rogue = [JointSetpoint(hand=HAND, seq=i, stamp_ns=time.time_ns(), names=list(core.names),
                                position=core.upper.tolist(), goal_id=f"rogue{i}") for i in range(100)]
         sent = flood(operator, bus.KeySpace().hand(HAND).setpoint, rogue, 0.6)
-        time.sleep(0.2)
+        states.fresh(5, states=20)  # the HAL has looped on well past the flood
         assert sent > 50
         witness = hal.hal
         assert isinstance(witness, WitnessHal)
         assert not {g for g in witness.goals if g and g.startswith("rogue")}
         assert hal.stats().setpoint_garbage == 0 and hal.stats().setpoints_rejected == 0
-        assert np.allclose(states.position(), before, atol=1e-6), "the hand moved"
-        # The rogue session was alive the whole time: it kept receiving states.
-        count = states.count
-        time.sleep(0.1)
-        assert states.count > count
+        assert np.allclose(states.fresh(5).position, before, atol=1e-6), "the hand moved"
+        # (the rogue session was alive the whole time: it kept receiving states)
     finally:
         states.close()
     assert deployment.denied("operator", "Put (ingress)", f"zee/{HAND}/setpoint"), deployment.router_log()[-3000:]
@@ -234,7 +209,7 @@ def test_a_hal_may_publish_only_its_own_state(deployment: Deployment, hal: HalRu
                                               operator: zenoh.Session) -> None:
     # hal-left's credentials, but the state key of another hand: the router drops it.
     with bus.open_session(session_config("hal-left", deployment.router.endpoint)) as impostor:
-        states = States(operator, "right")
+        states = StateWatch(operator, "right")
         try:
             time.sleep(0.3)
             fake = HandState(hand="right", seq=0, stamp_ns=time.time_ns(), names=["j"], position=[0.0])
@@ -269,7 +244,9 @@ def test_ls_and_the_compose_health_checks_work_under_the_policy(deployment: Depl
                                                                 operator: zenoh.Session) -> None:
     rows = fleet.list_hands(operator, window_s=0.5)
     assert [(r.hand, r.hal_kind, r.commander) for r in rows] == [(HAND, "dummy", True)]
-    assert rows[0].catalog_actions and rows[0].state_rate_hz and rows[0].state_rate_hz > 400
+    # States reach the operator (a loaded 2-core machine runs a 500 Hz HAL at 150-400 Hz: no rate window here).
+    assert rows[0].catalog_actions and rows[0].state_rate_hz and rows[0].state_age_s is not None
+    assert rows[0].state_age_s < 1.0
     # What compose.yaml runs as health checks, each with its service's own credentials.
     checks = {"hal-left": ["--service", "hal", "--hand", HAND], "commander": ["--service", "commander", "--hand", HAND],
               "extractor": ["--service", "extractor", "--hand", HAND], "recorder": ["--query", "zee/@recorder/status"]}
@@ -503,9 +480,9 @@ def test_a_hal_started_by_hand_joins_the_embedded_mesh_as_a_hal(embedded: Stack,
     try:
         embedded.wait_ready(NOBODY, 60, services=("hal",))
         assert embedded.session is not None
-        states = States(embedded.session, NOBODY)
+        states = StateWatch(embedded.session, NOBODY)
         try:
-            assert eventually(lambda: states.count > 10, 10), (tmp_path / "hal.log").read_text()[-2000:]
+            states.wait(lambda _s: states.count > 10, 10, "states of the HAL started by hand")
         finally:
             states.close()
     finally:

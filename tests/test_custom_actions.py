@@ -10,7 +10,7 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
-from conftest import corpus_files
+from conftest import catalog, corpus_files, load_hand
 
 from schemas import ActionCatalog, HandInfo
 from schemas.catalog import Composed, InnerAction, TimedStep, Trig
@@ -25,13 +25,11 @@ from schemas.custom import (
 )
 from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
 from services.extractor.custom import HandActions, definitions_path, read_definitions, write_definitions
-from services.extractor.extract import extract
 from zee import bus
 from zee.actions import Resolver
 from zee.bus import RpcError
 from zee.client import HandClient
 from zee.hands import bundled
-from zee.model import HandModel
 from zee.stack import Stack
 
 pytestmark = pytest.mark.timeout(300)
@@ -39,9 +37,8 @@ pytestmark = pytest.mark.timeout(300)
 
 @cache
 def hand(name: str) -> tuple[HandInfo, ActionCatalog]:
-    files = bundled()[name] if name in bundled() else corpus_files(name)
-    model = HandModel(*files)
-    return model.info(name), extract(model, name).catalog
+    source = f"bundled:{name}" if name in bundled() else name
+    return load_hand(source).info(name), catalog(source, name)
 
 
 def trigs(catalog: ActionCatalog) -> list[InnerAction]:
@@ -165,6 +162,7 @@ def ask(session: zenoh.Session, key: str, payload: bytes) -> bytes | ErrorReply:
     raise AssertionError(f"no reply on {key}")
 
 
+@pytest.mark.process
 def test_runtime_definition_service_in_order(tmp_path: Path) -> None:
     """The reference framework's service tests, in order, on one running extractor."""
     five = bundled()["five_finger"]
@@ -236,6 +234,7 @@ def check_phases(result: GoalResult, steps: list[TimedStep], sent_ns: int) -> No
         assert previous.status in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
 
 
+@pytest.mark.process
 def test_svh_timed_wide_grasp(showcase: Stack) -> None:
     with HandClient(showcase.session, "svh") as svh:
         timed = next(a for a in svh.actions().actions if a.name == "timed_wide_grasp")
@@ -252,6 +251,7 @@ def test_svh_timed_wide_grasp(showcase: Stack) -> None:
         svh.grasp(GraspGoal("single_joint_multiple_tips_3", ["left_hand_Finger_Spread"], closure=0.0), timeout=20)
 
 
+@pytest.mark.process
 def test_heri_drill_defined_at_run_time(showcase: Stack) -> None:
     session = showcase.session
     hold = ComposedDefinition("hold_handle", [InnerAction("trig", ["finger_2"]), InnerAction("trig", ["finger_3"]),

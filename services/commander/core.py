@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -51,16 +52,20 @@ PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance /
 DEADLINE_FACTOR = 2.0
 DEADLINE_SLACK_S = 5.0
 SUCCESS = (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
+# What most states say (shared, so that taking a state allocates nothing for them):
+NOTHING_STALLED: frozenset[str] = frozenset()
+NOT_SAID: Mapping[str, BlockedBy] = MappingProxyType({})
 
 
-def clamp(values: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+def clamp(values: np.ndarray, lower: np.ndarray | float, upper: np.ndarray | float) -> np.ndarray:
     """``values`` limited to [lower, upper], as a new array (two ufuncs: cheaper than np.clip on small arrays)."""
     return np.minimum(np.maximum(values, lower), upper)
 
 
-def minimum_jerk(tau: np.ndarray) -> np.ndarray:
-    """The minimum-jerk profile at ``tau`` (clipped to [0, 1]), one value per hand."""
-    tau = np.clip(tau, 0.0, 1.0)
+def minimum_jerk(now: float, since: np.ndarray, pace: np.ndarray) -> np.ndarray:
+    """How far along its minimum-jerk path (0 → 1) each motion begun at ``since`` is at ``now``
+    (``pace``: 1 / its duration)."""
+    tau = clamp((now - since) * pace, 0.0, 1.0)
     return tau * tau * tau * (10.0 + tau * (6.0 * tau - 15.0))
 
 
@@ -126,7 +131,8 @@ class Phase:
 class Motion:
     """A phase's motion, over all the hand's actuated joints: one row of the arrays a tick steps hands with.
 
-    The joints the phase does not move have ``moving`` False, ``delta`` 0 and an infinite tolerance.
+    The joints the phase does not move have ``moving`` False, ``start`` and ``target`` at their reference (so
+    ``delta`` 0: the reference is ``start + fraction × delta`` on every joint), and an infinite tolerance.
     """
 
     start: np.ndarray
@@ -136,6 +142,11 @@ class Motion:
     moving: np.ndarray  # bool
     since: float  # when it began (the caller's clock)
     duration: float  # planned, s
+
+    @property
+    def pace(self) -> float:
+        """1 / duration. (A motion planned for no time has no distance to go: any pace takes it there.)"""
+        return 1.0 / max(self.duration, 1e-9)
 
     @property
     def span(self) -> float:
@@ -160,6 +171,9 @@ class Goal:
     deadline: float = math.inf  # seconds from acceptance: the request's, or derived from the planned motion
     default_deadline: bool = False  # the request gave none
     last_feedback_at: float = -math.inf
+    # The set-points' max_effort and max_velocity (shared by them, never changed), for phase `limits_of`:
+    limits: tuple[list[float] | None, list[float] | None] = (None, None)
+    limits_of: int = -1
 
     @property
     def phase(self) -> Phase:
@@ -202,8 +216,8 @@ class HandController:
         self.measured: np.ndarray | None = None
         self.measured_at = -math.inf  # when `measured` arrived (the caller's clock)
         self._effort: list[float] = []  # the latest state's efforts, in the HAL's order
-        self.stalled: set[str] = set()
-        self._blocked_by: dict[str, BlockedBy] = {}  # what blocks each stalled joint, when the HAL says
+        self.stalled: frozenset[str] = NOTHING_STALLED
+        self._blocked_by: Mapping[str, BlockedBy] = NOT_SAID  # what blocks each stalled joint, when the HAL says
         # +1 / -1: the way each joint closes (from its open value towards its closed bound)
         self.closing = np.sign(np.array([joints[n].closed - joints[n].open for n in self.names]))
         self.fatal: Fault | None = None  # the first fatal fault of the latest state
@@ -212,6 +226,7 @@ class HandController:
         self._order = np.zeros(0, dtype=np.intp)
         self._in_order = False
         self.goal: Goal | None = None
+        self._stepper: Stepper | None = None  # for step(): its motion, stacked once
         self.seq = 0
         self._goal_count = 0
 
@@ -278,13 +293,13 @@ class HandController:
         goal = self.goal = Goal(goal_id or self.new_goal_id(), request, phases, now, stage_since=now)
         try:
             self._advance(goal, now, judge=False)  # a phase without wait starts moving at once: nothing can end yet
-            tick = Tick(self._setpoint(now))
+            setpoint = self._setpoint(now)
         except Exception:  # refused after all: the running goal goes on (and still gets its result)
             self.goal = previous
             raise
+        tick = Tick(setpoint if send is None else None)
         if send is not None:
-            send(tick.setpoint)
-            tick.setpoint = None
+            send(setpoint)
         if previous is not None:
             tick.results.append(self._finish(GoalStatus.PREEMPTED, "a newer goal took over", now, previous))
         if goal.request.deadline_s is not None:
@@ -355,8 +370,8 @@ class HandController:
         position = np.array(state.position, dtype=float)
         self.measured = position if self._in_order else position[self._order]
         self._effort = state.effort if len(state.effort) == len(self._state_names) else []
-        self.stalled = set(state.stalled) if state.stalled else set()
-        self._blocked_by = dict(zip(state.stalled, state.blocked_by, strict=True)) if state.blocked_by else {}
+        self.stalled = frozenset(state.stalled) if state.stalled else NOTHING_STALLED
+        self._blocked_by = dict(zip(state.stalled, state.blocked_by, strict=True)) if state.blocked_by else NOT_SAID
         self.fatal = next((f for f in state.faults if f.fatal), None) if state.faults else None
         self.measured_at = now
         self._fresh = True
@@ -370,7 +385,8 @@ class HandController:
         holds every verdict for this tick (the caller knows its set-points may not be arriving).
         (A `Stepper` steps many hands this way at once.)
         """
-        tick = Stepper().step([self], now, judge)[0]
+        self._stepper = self._stepper or Stepper()
+        tick = self._stepper.step([self], now, judge)[0]
         if isinstance(tick, Exception):
             raise tick
         return tick
@@ -458,7 +474,9 @@ class HandController:
         if goal.request.max_velocity is not None:
             velocity = np.minimum(velocity, goal.request.max_velocity)
         duration = float(np.max(PEAK_VELOCITY_FACTOR * np.abs(phase.target - start) / velocity, initial=0.0))
-        start_row, target = self._row(joints, start), self._row(joints, phase.target)
+        assert self.reference is not None
+        # The joints the phase leaves alone stay at their reference: there, start = target and the path is still.
+        start_row, target = self._row(joints, start, self.reference), self._row(joints, phase.target, self.reference)
         goal.motion = Motion(start_row, target - start_row, target, self._row(joints, self.tolerance[joints], np.inf),
                              self._row(joints, True, False), now, duration)
         goal.best_error, goal.last_progress_at, goal.holding = math.inf, now, False
@@ -466,9 +484,9 @@ class HandController:
         goal.stage, goal.stage_since = "moving", now
         phase.started_ns = time.time_ns()
 
-    def _row(self, joints: np.ndarray, values: np.ndarray | bool, fill: float | bool = 0.0) -> np.ndarray:
-        """``values`` at ``joints``, ``fill`` at the hand's other actuated joints."""
-        row = np.full(len(self.names), fill)
+    def _row(self, joints: np.ndarray, values: np.ndarray | bool, fill: np.ndarray | float | bool) -> np.ndarray:
+        """``values`` at ``joints``, ``fill`` (a value, or one per joint) at the hand's other actuated joints."""
+        row = np.broadcast_to(fill, len(self.names)).copy()
         row[joints] = values
         return row
 
@@ -480,23 +498,26 @@ class HandController:
         if goal is not None and goal.stage == "moving":
             motion = goal.motion
             assert motion is not None
-            tau = np.array(1.0 if motion.duration <= 0 else (now - motion.since) / motion.duration)
-            np.copyto(self.reference, motion.start + minimum_jerk(tau) * motion.delta, where=motion.moving)
+            fraction = minimum_jerk(now, np.array(motion.since), np.array(motion.pace))
+            self.reference[:] = motion.start + fraction * motion.delta
         return self._setpoint_message(self.reference.tolist())
 
     def _setpoint_message(self, position: list[float]) -> JointSetpoint:
         """The set-point of ``position`` (the reference), with the running goal's limits."""
         goal = self.goal
-        max_effort = max_velocity = None
-        if goal is not None and goal.request.max_effort is not None:
-            limit = self.effort.copy()
-            limit[goal.phase.index] = np.minimum(limit[goal.phase.index], goal.request.max_effort)
-            max_effort = limit.tolist()
-        if goal is not None and goal.request.max_velocity is not None:
-            max_velocity = np.minimum(self.velocity, goal.request.max_velocity).tolist()
         self.seq += 1
-        return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position,
-                           goal.goal_id if goal else None, None, max_effort, max_velocity)
+        if goal is None:
+            return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position)
+        if goal.limits_of != goal.index:  # the same for every set-point of a phase: made once
+            request, joints, max_effort = goal.request, goal.phase.index, None
+            if request.max_effort is not None:
+                limit = self.effort.copy()
+                limit[joints] = np.minimum(limit[joints], request.max_effort)
+                max_effort = limit.tolist()
+            max_velocity = (np.minimum(self.velocity, request.max_velocity).tolist()
+                            if request.max_velocity is not None else None)
+            goal.limits, goal.limits_of = (max_effort, max_velocity), goal.index
+        return OwnSetpoint(self.hand, self.seq, time.time_ns(), self.names, position, goal.goal_id, None, *goal.limits)
 
     def _hold_measured(self, phase: Phase) -> None:
         """Set the reference of the phase's joints to where they are (inside the limits)."""
@@ -663,7 +684,7 @@ class MotionStack:
             self.tolerance = np.array([m.tolerance for m in motions])
             self.moving = np.array([m.moving for m in motions])
             self.since = np.array([m.since for m in motions])
-            self.duration = np.array([m.duration for m in motions])
+            self.pace = np.array([m.pace for m in motions])
         return self
 
 
@@ -681,7 +702,7 @@ class Stepper:
 
     def step(self, controllers: Sequence[HandController], now: float, judge: bool = True) -> list[Tick | Exception]:
         ticks: list[Tick | Exception | None] = []
-        moving: dict[int, list[tuple[int, HandController, bool]]] = {}
+        moving: dict[int, tuple[list[int], list[HandController], list[bool]]] = {}  # by number of joints
         for k, controller in enumerate(controllers):
             tick: Tick | Exception | None
             try:
@@ -690,46 +711,51 @@ class Stepper:
                 tick, fresh = e, False
             ticks.append(tick)
             if tick is None:
-                moving.setdefault(len(controller.names), []).append((k, controller, fresh))
-        for width, hands in moving.items():
+                places, hands, judged = moving.setdefault(len(controller.names), ([], [], []))
+                places.append(k)
+                hands.append(controller)
+                judged.append(fresh)
+        for width, (places, hands, judged) in moving.items():
             done: list[Tick | Exception]
             try:
-                done = self._move(hands, now, self._stacks.setdefault(width, MotionStack()))
+                done = self._move(hands, judged, now, self._stacks.setdefault(width, MotionStack()))
             except Exception:  # one hand's rows broke the batch: step each on its own, to tell which
-                done = [self._move_one(hand, now) for hand in hands]
-            for (k, _, _), tick in zip(hands, done, strict=True):
+                done = [self._move_one(hand, fresh, now) for hand, fresh in zip(hands, judged, strict=True)]
+            for k, tick in zip(places, done, strict=True):
                 ticks[k] = tick
         return [t if t is not None else Tick() for t in ticks]
 
     @classmethod
-    def _move_one(cls, hand: tuple[int, HandController, bool], now: float) -> Tick | Exception:
+    def _move_one(cls, controller: HandController, fresh: bool, now: float) -> Tick | Exception:
         try:
-            return cls._move([hand], now, MotionStack())[0]
+            return cls._move([controller], [fresh], now, MotionStack())[0]
         except Exception as e:
             return e
 
     @staticmethod
-    def _move(hands: list[tuple[int, HandController, bool]], now: float, stack: MotionStack) -> list[Tick | Exception]:
-        """The ticks of hands whose goals are moving (none past its deadline)."""
-        goals = [controller.goal for _, controller, _ in hands]
-        motions = [goal.motion for goal in goals if goal is not None]
-        assert len(motions) == len(hands)
-        rows = stack.of(motions)  # type: ignore[arg-type]
-        tau = np.divide(now - rows.since, rows.duration, out=np.ones(len(hands)), where=rows.duration > 0)
-        reference = np.array([controller.reference for _, controller, _ in hands])
-        np.copyto(reference, rows.start + minimum_jerk(tau)[:, None] * rows.delta, where=rows.moving)
-        error = np.abs(rows.target - np.array([controller.measured for _, controller, _ in hands]))
-        within = (error <= rows.tolerance).all(axis=1).tolist()
-        total = np.where(rows.moving, error, 0.0).sum(axis=1).tolist()
+    def _move(controllers: list[HandController], fresh: list[bool], now: float,
+              stack: MotionStack) -> list[Tick | Exception]:
+        """The ticks of hands whose goals are moving (none past its deadline); ``fresh``: whose states to judge."""
+        goals, motions, measured = [], [], []
+        for controller in controllers:
+            goal = controller.goal
+            assert goal is not None and goal.motion is not None and controller.measured is not None
+            goals.append(goal)
+            motions.append(goal.motion)
+            measured.append(controller.measured)
+        rows = stack.of(motions)
+        reference = rows.start + minimum_jerk(now, rows.since, rows.pace)[:, None] * rows.delta
+        error = np.abs(rows.target - np.array(measured))
+        within = np.logical_and.reduce(error <= rows.tolerance, axis=1).tolist()
+        total = np.add.reduce(np.where(rows.moving, error, 0.0), axis=1).tolist()
         positions = reference.tolist()
         ticks: list[Tick | Exception] = []
-        for k, (_, controller, fresh) in enumerate(hands):
+        for k, controller in enumerate(controllers):
             goal = goals[k]
-            assert goal is not None
             try:
                 controller.reference = reference[k]
                 tick = Tick(controller._setpoint_message(positions[k]))
-                verdict = controller._verdict(goal, now, within[k], total[k]) if fresh else None
+                verdict = controller._verdict(goal, now, within[k], total[k]) if fresh[k] else None
                 result = controller._advance(goal, now, verdict=verdict) if verdict is not None else None
                 controller._end_tick(tick, goal, now, result)
                 ticks.append(tick)
