@@ -13,6 +13,9 @@ the commander's place (ticks, reads the states, sends each hand a fixed set-poin
 machine and Zenoh give before any commander work. The commander runs its control loop under SCHED_FIFO
 (``--rt-priority``, as a deployment on a busy machine would; 0 turns it off), and so does the floor.
 
+A stack that does not come up (a hand not ready within the wait) ends its ramp with a failed row that says why
+(``error``), and the run goes on.
+
 For N in the same series the floor is ramped too, with the same criterion: ``floor_hands`` is the largest N it
 holds (``floor_capped`` when it held the whole series), ``hands_vs_floor`` the commander's share of it.
 
@@ -268,9 +271,14 @@ def main() -> int:
 
     def ramp(what: str, floor: bool) -> list[dict[str, Any]]:
         """The series, rising, up to and including the first N that fails the criterion."""
-        rows = []
+        rows: list[dict[str, Any]] = []
         for n in series:
-            row = measure(n, args.rate, args.seconds, args.rt_priority, floor=floor)
+            try:
+                row = measure(n, args.rate, args.seconds, args.rt_priority, floor=floor)
+            except TimeoutError as e:  # a stack that never came up: said in the row, and the run goes on
+                print(f"{what}: {n:4d} hands: {e} FAIL", file=sys.stderr)
+                rows.append({"hands": n, "error": str(e), "ok": False})
+                break
             report(what, row, args.rate)
             rows.append({**row, "ok": passes(row)})
             if not passes(row):
@@ -291,18 +299,17 @@ def main() -> int:
     hands = best["hands"] if passing else 0
     floor_hands = floor_passing[-1]["hands"] if floor_passing else 0
     print(load.describe() + " (figures on a busy machine are indicative only)", file=sys.stderr)
+    cpu, floor_cpu = best.get("cpu_us_per_hand_tick"), at_best.get("cpu_us_per_hand_tick")
     print(json.dumps({"hands": hands, "rate_hz": args.rate,
-                      "p99_jitter_us": best["p99_jitter_us"], "dropped": best["dropped"],
+                      "p99_jitter_us": best.get("p99_jitter_us"), "dropped": best.get("dropped"),
                       "rt_priority": args.rt_priority, "floor_hands": floor_hands,
                       # the floor at the commander's N, as before:
-                      "floor_p99_jitter_us": at_best["p99_jitter_us"], "floor_dropped": at_best["dropped"],
+                      "floor_p99_jitter_us": at_best.get("p99_jitter_us"), "floor_dropped": at_best.get("dropped"),
                       "floor_capped": bool(floor_passing) and floor_hands == series[-1],  # passed the whole series
                       "hands_vs_floor": round(hands / floor_hands, 3) if floor_hands else None,
                       # CPU time of the commander's process (and of the floor's) per hand and tick, at that N:
-                      "cpu_us_per_hand_tick": best["cpu_us_per_hand_tick"],
-                      "floor_cpu_us_per_hand_tick": at_best["cpu_us_per_hand_tick"],
-                      "cpu_vs_floor": round(best["cpu_us_per_hand_tick"] / at_best["cpu_us_per_hand_tick"], 2)
-                      if at_best["cpu_us_per_hand_tick"] > 0 else None,
+                      "cpu_us_per_hand_tick": cpu, "floor_cpu_us_per_hand_tick": floor_cpu,
+                      "cpu_vs_floor": round(cpu / floor_cpu, 2) if cpu and floor_cpu else None,
                       "series": results, "floor_series": floor_rows, **load.report()}))
     return 0
 
