@@ -13,7 +13,7 @@ import msgspec
 
 from zee import bus
 from zee.cliargs import add_session_arguments, key_space_from_args, non_negative, open_session_from_args
-from zee.errors import ZeeError
+from zee.exitcodes import run_command
 from zee.log.dummy import GoalReplay, replay_against_dummy
 from zee.log.dummy_setpoints import DummyReplay
 from zee.log.export import export_json
@@ -242,10 +242,4 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_commands(sub)
     args = parser.parse_args(argv)
     run: Callable[[argparse.Namespace], int] = args.run
-    try:
-        return run(args)
-    except ZeeError as e:
-        print(f"zee: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        return 130
+    return run_command(lambda: run(args))
