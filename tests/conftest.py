@@ -12,6 +12,7 @@ import os
 import subprocess
 import time
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from zee import bus, credentials
 from zee.catalog_io import write_catalog
 from zee.hands import bundled
 from zee.model import HandModel
+from zee.stack import Stack
 
 ROOT = Path(__file__).resolve().parents[1]
 CORPUS = Path(os.environ.get("ZEE_HANDS", ROOT.parent / "shared" / "hands"))
@@ -147,6 +149,27 @@ SLOW_HANDS = frozenset({"schunk", "qbhand", "heri_II", "shadow", "allegro"})
 def tiered(names: Iterable[str]) -> list[ParameterSet | str]:
     """Hand names (corpus, ``bundled:`` or ``wild:``) as test parameters, the slow hands marked ``slow``."""
     return [pytest.param(n, marks=pytest.mark.slow) if n.removeprefix("wild:") in SLOW_HANDS else n for n in names]
+
+
+def hand_source(hand_id: str, name: str) -> str:
+    """The services' ``HAND=URDF,SRDF`` argument: a corpus or ``bundled:`` hand served as ``hand_id``."""
+    urdf, srdf = hand_files(name)
+    return f"{hand_id}={urdf},{srdf}"
+
+
+@contextmanager
+def dummy_stack(hands: dict[str, str], log_dir: Path | None = None) -> Iterator[Stack]:
+    """Extractor, commander and a hal_dummy for each hand (hand id -> corpus or ``bundled:`` name), each its
+    own process on a free port, every hand ready."""
+    with Stack(bus.free_port(), log_dir=log_dir) as stack:
+        sources = [hand_source(h, name) for h, name in hands.items()]
+        stack.extractor(*sources)
+        stack.commander()
+        for source in sources:
+            stack.hal_dummy(source)
+        for hand in hands:
+            stack.wait_ready(hand, 60)
+        yield stack
 
 
 def eventually(check: Callable[[], bool], timeout: float = 3.0, step: float = 0.01) -> bool:

@@ -19,18 +19,17 @@ import msgspec
 import numpy as np
 import pytest
 import zenoh
+from conftest import dummy_stack
 
 from schemas import ActionCatalog, HandInfo, Trig
 from schemas.messages import Fault, FaultCode, GoalStatus, GraspGoal, HandState, JointSetpoint
 from zee import bus, credentials
 from zee.client import HandClient
-from zee.hands import bundled
 from zee.stack import Stack
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 
 HAND = "victim"
-FIVE = bundled()["five_finger"]
 KEYS = bus.KeySpace().hand(HAND)
 
 
@@ -71,11 +70,7 @@ class Watch:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    with Stack(bus.free_port(), log_dir=tmp_path_factory.mktemp("hostile")) as s:
-        s.extractor(f"{HAND}={FIVE[0]},{FIVE[1]}")
-        s.commander()
-        s.hal_dummy(f"{HAND}={FIVE[0]},{FIVE[1]}")
-        s.wait_ready(HAND, 60)
+    with dummy_stack({HAND: "bundled:five_finger"}, log_dir=tmp_path_factory.mktemp("hostile")) as s:
         yield s
 
 

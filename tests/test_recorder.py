@@ -26,7 +26,7 @@ from typing import Any
 import msgspec
 import pytest
 import zenoh
-from conftest import eventually
+from conftest import dummy_stack, eventually
 from mcap.reader import NonSeekingReader, make_reader
 
 from schemas.hand import FingerInfo, HandInfo, JointInfo
@@ -888,18 +888,11 @@ def goals_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real session recorded (extractor, commander, dummy HAL, recorder): a goal that succeeds, a slow one
     preempted by the next, one past its deadline, one cancelled."""
     from zee.client import HandClient
-    from zee.hands import bundled
-    from zee.stack import Stack
 
-    urdf, srdf = bundled()["five_finger"]
     tmp = tmp_path_factory.mktemp("goals")
     log = tmp / "goals.mcap"
     requests = GOAL_REQUESTS
-    with Stack(bus.free_port(), log_dir=tmp / "services") as stack:
-        stack.extractor(f"{GOAL_HAND}={urdf},{srdf}")
-        stack.commander()
-        stack.hal_dummy(f"{GOAL_HAND}={urdf},{srdf}")
-        stack.wait_ready(GOAL_HAND, 60)
+    with dummy_stack({GOAL_HAND: "bundled:five_finger"}, log_dir=tmp / "services") as stack:
         stack.recorder(log)
         assert stack.session is not None
         with HandClient(stack.session, GOAL_HAND) as client:

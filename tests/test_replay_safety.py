@@ -17,12 +17,11 @@ from pathlib import Path
 import msgspec
 import pytest
 import zenoh
+from conftest import dummy_stack
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from zee import bus, logtools
 from zee.client import HandClient
-from zee.hands import bundled
-from zee.stack import Stack
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 
@@ -31,18 +30,9 @@ HAND = "rs"
 SPACE = bus.KeySpace()
 
 
-def source(name: str) -> str:
-    urdf, srdf = bundled()[name]
-    return f"{HAND}={urdf},{srdf}"
-
-
 def record_demo(log: Path, tmp: Path) -> list[str]:
     """A short session of five_finger as ``rs`` (two goals), recorded; returns the recorded goal ids."""
-    with Stack(bus.free_port(), log_dir=tmp / "rec-services") as stack:
-        stack.extractor(source("five_finger"))
-        stack.commander()
-        stack.hal_dummy(source("five_finger"))
-        stack.wait_ready(HAND, 60)
+    with dummy_stack({HAND: "bundled:five_finger"}, log_dir=tmp / "rec-services") as stack:
         stack.recorder(log)
         assert stack.session is not None
         with HandClient(stack.session, HAND) as client:
@@ -112,12 +102,8 @@ def test_replay_of_a_demo_log_leaves_a_running_stack_alone(tmp_path: Path) -> No
     log = tmp_path / "demo.mcap"
     recorded_ids = record_demo(log, tmp_path)
     live_log = tmp_path / "live.mcap"
-    port = bus.free_port()
-    with Stack(port, log_dir=tmp_path / "live-services") as stack:
-        stack.extractor(source("parallel_gripper"))
-        stack.commander()
-        stack.hal_dummy(source("parallel_gripper"))
-        stack.wait_ready(HAND, 60)
+    with dummy_stack({HAND: "bundled:parallel_gripper"}, log_dir=tmp_path / "live-services") as stack:
+        port = stack.port
         stack.recorder(live_log)
         assert stack.session is not None
         with HandClient(stack.session, HAND) as client:
