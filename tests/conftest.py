@@ -1,15 +1,9 @@
-"""Shared fixtures: the hand corpus (from $ZEE_HANDS or ../shared/hands), cached extractions, and the tiers.
-
-Tiers (registered in pyproject.toml): an unmarked test is in the fast tier — pure, no processes, no Zenoh
-sessions, no sleeps — and runs first; ``slow`` tests are pure but expensive (big extractions, physics);
-``process`` tests start processes, open Zenoh sessions or wait on the clock. ``python -m pytest -q`` runs all
-three in that order; ``-m "not slow and not process"`` runs the fast tier alone.
-"""
+"""Shared fixtures: the hand corpus (from $ZEE_HANDS or ../shared/hands), cached extractions and catalogs,
+stacks of services; the tiers are tests/tiers.py's."""
 
 from __future__ import annotations
 
 import os
-import subprocess
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -34,72 +28,7 @@ CORPUS = Path(os.environ.get("ZEE_HANDS", ROOT.parent / "shared" / "hands"))
 CORPUS_HANDS = ["schunk", "robotiq_2f_140", "robotiq_3f", "qbhand", "heri_II",
                 "test_ee", "test_ee_spread", "two_finger", "two_finger_mimic"]
 
-
-TIERS = ("slow", "process")  # after the fast (unmarked) tier, in this order
-
-
-def tier(item: pytest.Item) -> int:
-    """0 for the fast tier, else 1 + the index of the last tier the test is marked with."""
-    return max((i + 1 for i, name in enumerate(TIERS) if item.get_closest_marker(name)), default=0)
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    items.sort(key=tier)  # stable: within a tier, the files' order
-
-
-def pytest_runtest_setup(item: pytest.Item) -> None:
-    """A fast-tier test that starts a process, opens a Zenoh session or sleeps fails, saying so: the fast tier
-    stays pure (and fast) without anyone having to remember it."""
-    if tier(item) != 0:
-        return
-    patch = pytest.MonkeyPatch()
-    item.stash[_PURITY] = patch
-
-    def refuse(what: str) -> Callable[..., None]:
-        def refused(*_args: object, **_kwargs: object) -> None:
-            __tracebackhide__ = True
-            raise ImpureFastTest(f"{item.nodeid} {what}: mark it @pytest.mark.process")
-        return refused
-
-    patch.setattr(subprocess.Popen, "__init__", refuse("starts a process"))
-    patch.setattr(zenoh, "open", refuse("opens a Zenoh session"))
-    patch.setattr(time, "sleep", refuse("sleeps"))
-
-
-def pytest_runtest_teardown(item: pytest.Item) -> None:
-    patch = item.stash.get(_PURITY, None)
-    if patch is not None:
-        patch.undo()
-
-
-class ImpureFastTest(AssertionError):
-    """A test in the fast tier did what only the process tier may."""
-
-
-_PURITY = pytest.StashKey[pytest.MonkeyPatch]()
-
-
-def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
-    """Each tier's test count and summed test time, to keep the fast tier's budget (< 60 s) visible."""
-    totals: dict[int, list[float]] = {}
-    for reports in terminalreporter.stats.values():
-        for report in reports:
-            if isinstance(report, pytest.TestReport):
-                entry = totals.setdefault(getattr(report, "tier", 0), [0, 0.0])
-                entry[0] += report.when == "call"
-                entry[1] += report.duration
-    names = ("fast", *TIERS)
-    line = ", ".join(f"{names[t]} {int(n)} tests {s:.1f} s" for t, (n, s) in sorted(totals.items()))
-    if line:
-        terminalreporter.write_line(f"tiers: {line}")
-
-
-@pytest.hookimpl(wrapper=True)
-def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[pytest.TestReport]:
-    report: pytest.TestReport = yield
-    report.tier = tier(item)  # type: ignore[attr-defined]
-    return report
-
+pytest_plugins = ("tiers", "pytester")
 
 def corpus_files(name: str) -> tuple[Path, Path]:
     if not CORPUS.is_dir():
