@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from schemas import ActionCatalog, HandInfo
@@ -57,6 +58,8 @@ FIRST_STATE_WAIT_S = 0.5  # a grasp for a live HAL not heard from yet waits this
 HAL_STALE_S = 2.0  # a goal whose HAL sends no state for this long (its token alive or not) is aborted
 SELF_STALL_S = 0.5  # the control loop did not run for this long: this commander was stalled, not its HALs
 RECOVERY_S = 2.0  # ... and a HAL token lost then counts as lost only if the HAL stays silent this long
+DESCRIPTION_GRACE_S = 1.0  # a hand's extractor is up but its latched model/catalog not here yet: ask after this
+DESCRIPTION_ASKS = 6  # ... then again with the wait doubled, up to 10 s, this many times in all
 REPORT_INTERVAL_S = 60.0  # a hand's repeated trouble of one kind is logged at once, then once per interval
 STEP = Tick()  # (by identity) a hand to step: see CommanderService._check
 
@@ -112,6 +115,7 @@ class CommanderService:
         self.rt_priority = rt_priority
         self.slots: dict[str, HandSlot] = {}
         self._slots_lock = threading.Lock()
+        self._describing: set[str] = set()  # hands whose description is being fetched (_watch_description)
         self._declared: list[object] = []
         self._stop = threading.Event()
         self._wake = threading.Event()  # a hand became ready: re-plan the next tick
@@ -179,7 +183,10 @@ class CommanderService:
         """``<hand>/model/@adv/pub/<zid>/...`` went away: if it was the hand's extractor, unbind and
         take the description another session sent meanwhile (a restarted extractor's)."""
         parts = self.space.split(str(sample.key_expr))
-        if parts is None or sample.kind != zenoh.SampleKind.DELETE:
+        if parts is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._watch_description(parts[0])
             return
         chunks = parts[1].split("/")
         zid = chunks[3] if len(chunks) > 3 else None
@@ -195,6 +202,48 @@ class CommanderService:
                 slot.extractor, slot.extractor_bound = source, True
                 self._adopt(slot, message)
         log.info("%s: extractor session %s gone", parts[0], zid)
+
+    def _watch_description(self, hand: str) -> None:
+        """A model publisher of ``hand`` appeared: make sure its model and catalog arrive.
+
+        A latched sample is put once. Put while the route from the extractor to this session is still being
+        built (a client of a router, at load 20: about 1 stack start in 6), it never comes, and the hand is
+        never ready. So if they are not here after DESCRIPTION_GRACE_S, they are asked from the extractor's
+        queryables, the replier's session standing for the source."""
+        with self._slots_lock:
+            if hand in self._describing:
+                return
+            self._describing.add(hand)
+        threading.Thread(target=self._fetch_description, args=(hand,), name=f"describe-{hand}", daemon=True).start()
+
+    def _fetch_description(self, hand: str) -> None:
+        slot, keys, wait = self.slot(hand), self.space.hand(hand), DESCRIPTION_GRACE_S
+        try:
+            for _ in range(DESCRIPTION_ASKS):
+                if self._stop.wait(wait):
+                    return
+                with slot.lock:
+                    known = ((keys.model, HandInfo, slot.info), (keys.catalog, ActionCatalog, slot.catalog))
+                missing: list[tuple[str, type[HandInfo | ActionCatalog]]] = [
+                    (key, kind) for key, kind, value in known if value is None]
+                if not missing:
+                    return
+                log.info("%s: no latched %s yet: asking the extractor", hand, " nor ".join(k for k, _ in missing))
+                for key, kind in missing:
+                    for reply in self.session.get(key, timeout=1.0):
+                        if reply.ok is None:
+                            continue
+                        try:
+                            message = bus.decode_payload(reply.ok.payload.to_bytes(), kind, reply.ok.encoding)
+                        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+                            log.warning("garbage in reply on %s: %s", key, e)
+                            continue
+                        replier = None if reply.replier_id is None else str(reply.replier_id.zid)
+                        self._on_description(hand, message, replier)
+                wait = min(2 * wait, 10.0)
+        finally:
+            with self._slots_lock:
+                self._describing.discard(hand)
 
     def _adopt(self, slot: HandSlot, message: HandInfo | ActionCatalog) -> None:
         """Take a model or catalog from the bound extractor (``slot.lock`` held)."""
