@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -27,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from bench._load import MachineLoad
+from bench._process import interrupt
 from zee import access, bus, credentials
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,12 +97,7 @@ def main() -> None:
                 alive = up.poll() is None
                 watch.close()
         finally:
-            up.send_signal(signal.SIGINT)
-            try:
-                up.wait(20)
-            except subprocess.TimeoutExpired:
-                up.kill()
-                up.wait(5)
+            interrupt(up)
         log = home / "state" / "zee" / "logs" / "commander.log"
         lost = log.read_text(errors="replace").count("HAL lost") if log.exists() else None
     print(load.describe(), file=sys.stderr)

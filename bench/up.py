@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -24,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._load import MachineLoad
+from bench._process import interrupt
 from zee import bus
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,12 +46,7 @@ def start_up(tree: Path, home: Path, timeout: float) -> float:
                 break
         raise RuntimeError(f"{tree}: zee up not ready (exit code {up.poll()})")
     finally:
-        up.send_signal(signal.SIGINT)
-        try:
-            up.wait(20)
-        except subprocess.TimeoutExpired:
-            up.kill()
-            up.wait(5)
+        interrupt(up)
 
 
 def main() -> None:
