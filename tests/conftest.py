@@ -4,6 +4,7 @@ stacks of services; the tiers are tests/tiers.py's."""
 from __future__ import annotations
 
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -99,6 +100,17 @@ def dummy_stack(hands: dict[str, str], log_dir: Path | None = None) -> Iterator[
         for hand in hands:
             stack.wait_ready(hand, 60)
         yield stack
+
+
+def wait_streamed(session: zenoh.Session, hand: str, timeout: float = 30.0) -> None:
+    """Until the commander streams set-points to ``hand``: it has learnt of a new HAL (through its own presence
+    watcher, after the HAL's token is up) and ticks it."""
+    streamed = threading.Event()
+    sub = session.declare_subscriber(bus.KeySpace().hand(hand).setpoint, lambda _sample: streamed.set())
+    try:
+        assert streamed.wait(timeout), f"the commander streamed no set-point to {hand} within {timeout} s"
+    finally:
+        sub.undeclare()
 
 
 def eventually(check: Callable[[], bool], timeout: float = 3.0, step: float = 0.01) -> bool:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import corpus_files
+from conftest import corpus_files, wait_streamed
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from schemas.sim import Scene
@@ -139,9 +139,10 @@ def hals(stack: Stack, *hands: str) -> Iterator[None]:
         else:
             stack.hal_mujoco(source(hand, FREE_AIR[hand]), name=f"hal_{hand}")
     try:
+        assert stack.session is not None
         for hand in hands:
             stack.wait_ready(hand, 90)
-        time.sleep(1.0)  # the commander learns of a new HAL through its own presence watcher
+            wait_streamed(stack.session, hand)
         yield
     finally:
         for hand in hands:

@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
-from conftest import corpus_files, seeded_catalogs
+from conftest import corpus_files, seeded_catalogs, wait_streamed
 
 from schemas.messages import ErrorCode, GoalStatus, GraspGoal, HandState
 from schemas.sim import BaseMove, SimStatus, StatusRequest
@@ -61,7 +61,7 @@ def hal(stack: Stack, hand: str, files: tuple[Path, Path], scene: str | None = N
     stack.hal_mujoco(source(hand, files), scene=scene, name=f"hal_{hand}")
     try:
         stack.wait_ready(hand, 90)
-        time.sleep(1.0)  # the commander learns of a new HAL through its own presence watcher
+        wait_streamed(stack.session, hand)
         with HandClient(stack.session, hand) as client:
             yield client
     finally:
