@@ -65,7 +65,7 @@ class TipGeometry:
         self.queries = 0
         self._q_act = np.zeros(len(hand.actuated))
         self._clamp = True
-        self._transforms = {}
+        self._transforms: dict[int, coal.Transform3s] = {}
         # Joint values of the current configuration, for clearance certificates (None outside the limits).
         self.full: np.ndarray | None = None
         self.generation = 0  # counts configurations, so that what depends on one can be kept for it
@@ -84,7 +84,7 @@ class TipGeometry:
         else:
             pin.forwardKinematics(self.hand.model, self.data, q)
         pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
-        self._transforms: dict[int, coal.Transform3s] = {}
+        self._transforms = {}
         self.generation += 1
 
     def transform(self, index: int) -> coal.Transform3s:
