@@ -136,6 +136,14 @@ def zee_config_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     yield from _session_env(tmp_path_factory, "zee-config", credentials.ENV_CONFIG_DIR)
 
 
+@pytest.fixture(autouse=True)
+def no_inherited_user(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test starts presenting the default user: a $ZEE_USER from the developer's shell, or one a test
+    left in this process's environment, would give every later client command another role (the commander's
+    cannot send goals: each `zee grasp` then waited out its timeout)."""
+    monkeypatch.delenv(credentials.ENV_USER, raising=False)
+
+
 def _session_env(factory: pytest.TempPathFactory, name: str, variable: str) -> Iterator[Path]:
     """A fresh directory named in the environment variable for the whole test session."""
     path = factory.mktemp(name)

@@ -56,3 +56,13 @@ def test_zee_passes_options_through_to_its_services(capsys: pytest.CaptureFixtur
     with pytest.raises(SystemExit) as done:
         cli.main(["hal-dummy", "--rate", "0", "five_finger"])
     assert done.value.code == 2 and "--rate" in capsys.readouterr().err
+
+
+def test_a_service_run_in_process_leaves_no_role_behind() -> None:
+    """`zee commander` presents the commander's user while it runs; run in-process (here, or embedded), the
+    process's later clients must present their own again (it leaked into every later test's `zee grasp`)."""
+    from zee import cli, credentials
+
+    with pytest.raises(SystemExit):
+        cli.main(["commander", "--help"])
+    assert credentials.ENV_USER not in os.environ

@@ -9,7 +9,8 @@ import os
 import sys
 import threading
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -689,13 +690,27 @@ def cmd_hands(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+@contextmanager
+def _presenting(user: str) -> Iterator[None]:
+    """A service presents its role's user (unless $ZEE_USER says otherwise) while it runs, and only then: run
+    in-process (tests, embedding), it must not leave its role to every later client of the process."""
+    before = os.environ.get(credentials.ENV_USER)
+    os.environ.setdefault(credentials.ENV_USER, user)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(credentials.ENV_USER, None)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
 
     def run() -> int:
         if argv and argv[0] in SERVICES:  # the service parses its own options (argparse's REMAINDER stops at "-x")
-            os.environ.setdefault(credentials.ENV_USER, access.role_of(SERVICES[argv[0]][0]))  # its role's user
-            return int(importlib.import_module(SERVICES[argv[0]][0]).main(argv[1:]))
+            module = SERVICES[argv[0]][0]
+            with _presenting(access.role_of(module)):
+                return int(importlib.import_module(module).main(argv[1:]))
         parser = build_parser(argv[0] if argv and not argv[0].startswith("-") else None)
         args = parser.parse_args(argv)
         if args.command is None:
