@@ -8,6 +8,7 @@ port, with its catalog and log directories in a temporary XDG home.
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import signal
@@ -455,15 +456,22 @@ def test_a_standby_hal_takes_over_when_the_first_stops(tmp_path: Path) -> None:
 def test_sigint_at_any_moment_of_view_start_up_stops_it(tmp_path: Path) -> None:
     env = environment(tmp_path, uuid.uuid4().hex)
     for moment in (0.5, 1.5, 3.0, 6.0):
-        view = subprocess.Popen([sys.executable, "-m", "zee.cli", "view", "--port", str(bus.free_port()),
-                                 "--http-port", str(bus.free_port())], env=env, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.PIPE, text=True)
-        time.sleep(moment)
-        view.send_signal(signal.SIGINT)
-        sent = time.monotonic()
-        code = view.wait(10)
+        err = tmp_path / f"view-{moment}.err"  # a file, not a pipe nobody reads while waiting: a full pipe blocks exit
+        with err.open("w") as stderr:
+            view = subprocess.Popen([sys.executable, "-m", "zee.cli", "view", "--port", str(bus.free_port()),
+                                     "--http-port", str(bus.free_port())], env=env, stdout=subprocess.DEVNULL,
+                                    stderr=stderr, text=True)
+            time.sleep(moment)
+            view.send_signal(signal.SIGINT)
+            sent = time.monotonic()
+            try:
+                code = view.wait(10)
+            except subprocess.TimeoutExpired:
+                view.kill()
+                raise AssertionError(f"SIGINT at {moment} s: still running 10 s later; stderr: "
+                                     f"{err.read_text()[-2000:]}") from None
         assert time.monotonic() - sent < GONE_S, f"SIGINT at {moment} s"
-        assert code in (0, 130, -signal.SIGINT), view.stderr.read() if view.stderr else ""
+        assert code in (0, 130, -signal.SIGINT), err.read_text()[-2000:]
 
 
 @pytest.mark.process
@@ -471,9 +479,11 @@ def test_ctrl_c_while_the_cli_is_still_importing_exits_130_quietly(tmp_path: Pat
     # The `zee` command's entry point (zee/__main__.py, also `python -m zee`). How long the import takes is
     # measured here, so that the interrupts land inside it whatever the machine's load.
     env = environment(tmp_path, uuid.uuid4().hex)
-    start = time.monotonic()
-    subprocess.run([sys.executable, "-c", "import zee.cli"], env=env, check=True, timeout=60)
-    importing = time.monotonic() - start
+    importing = math.inf
+    for _ in range(3):  # the warm figure: the first import in a fresh clone also compiles every module
+        start = time.monotonic()
+        subprocess.run([sys.executable, "-c", "import zee.cli"], env=env, check=True, timeout=60)
+        importing = min(importing, time.monotonic() - start)
     codes = []
     for fraction in (0.5, 0.6, 0.7, 0.8, 0.9):
         process = subprocess.Popen([sys.executable, "-m", "zee", "ls", "--port", str(bus.free_port())], env=env,

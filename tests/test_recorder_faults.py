@@ -149,7 +149,8 @@ def test_a_full_disk_stops_recording_cleanly_with_bounded_memory(tiny_disk: Path
     assert grew < 4 * 2**20, grew
     assert cpu < 0.5, cpu  # a spinning recorder burns ~3 s of CPU in those 3 s
     assert took < 2.0, took
-    assert final.stopped_reason == st.stopped_reason and final.dropped > 0
+    # What the full disk left queued is counted as dropped: some on a busy host, none when the writer kept up.
+    assert final.stopped_reason == st.stopped_reason and final.dropped >= st.dropped
     # The control path does not notice the stopped recorder: it takes no CPU (above) and no samples (it undeclared
     # its subscriptions). The median is compared; the p99 is printed only: on a 2-core host shared with other work a
     # single scheduling stall of 100 ms moves it, recorder or not.
