@@ -4,6 +4,7 @@ stacks of services; the tiers are tests/tiers.py's."""
 from __future__ import annotations
 
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -134,6 +135,15 @@ def zee_config_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """The embedded mesh's credentials live in a directory of the test run, never in ~/.config/zee;
     every process a test starts inherits it."""
     yield from _session_env(tmp_path_factory, "zee-config", credentials.ENV_CONFIG_DIR)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def interruptible_children() -> None:
+    """Children of this test run get SIGINT's default action, however the run was started: a shell starts a
+    background job (`.ci/run &`) with SIGINT ignored, every child would inherit that, and the Ctrl-C tests would
+    see `zee view` ignore the interrupt. A handler (unlike SIG_IGN) is reset to the default by exec."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True)
