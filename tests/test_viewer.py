@@ -112,17 +112,29 @@ class Browser:
         text = self.evaluate("document.body ? document.body.innerText : ''")
         raise AssertionError(f"timed out waiting for {what}; page text:\n{text}")
 
-    def click_button(self, label: str) -> None:
-        """Scroll the button into view and click its centre with real mouse events."""
-        box = self.evaluate(
+    def click_button(self, label: str, timeout: float = 10) -> None:
+        """Click the button's centre with real mouse events, once the page has stopped moving it.
+
+        Panels grow while hands come and go; a click aimed before the layout settles lands beside the button.
+        """
+        aim = (
             "(() => { const b = [...document.querySelectorAll('button')]"
             f".find(e => e.innerText.trim() === {json.dumps(label)});"
             " if (!b) return null; b.scrollIntoView({block: 'center'});"
-            " const r = b.getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2]; })()"
+            " const r = b.getBoundingClientRect(), x = r.x + r.width / 2, y = r.y + r.height / 2;"
+            " return [x, y, b.contains(document.elementFromPoint(x, y))]; })()"
         )
-        assert box is not None, f"no button {label!r} on the page"
-        time.sleep(0.3)  # let the scroll settle before aiming
-        x, y = box
+        deadline = time.monotonic() + timeout
+        previous = None
+        while True:
+            box = self.evaluate(aim)
+            assert box is not None, f"no button {label!r} on the page"
+            if box[2] and box == previous:
+                break
+            assert time.monotonic() < deadline, f"button {label!r} never stood still under the pointer: {box}"
+            previous = box
+            time.sleep(0.3)
+        x, y, _ = box
         self.call("Input.dispatchMouseEvent", type="mouseMoved", x=x, y=y)
         for kind in ("mousePressed", "mouseReleased"):
             self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
@@ -212,18 +224,20 @@ def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_p
     with Stack(bus.free_port(), log_dir=logs) as stack, logs_on_failure(logs):
         stack.extractor(SOURCE, UNDRAWN_SOURCE)
         stack.commander()
-        stack.hal_dummy(SOURCE, name="hal_ff")
+        # The undrawn hand comes first, so its panel is first: the drawn hand's actions must be open anyway.
         stack.hal_dummy(UNDRAWN_SOURCE, name="hal_grip")
         stack.add("viewer", "zee.viewer", ["--hand", SOURCE, "--http-port", str(http_port)])
-        stack.wait_ready(HAND, 60)
         stack.wait_ready(UNDRAWN, 60)
         wait_http(url, 60, stack)
+        browser.call("Page.navigate", url=url)
+        browser.wait_for(f"(document.body?.innerText ?? '').includes('hand {UNDRAWN}')", 45, "the first hand's panel")
+        stack.hal_dummy(SOURCE, name="hal_ff")
+        stack.wait_ready(HAND, 60)
         assert stack.session is not None
         watch = StateWatch(stack.session, HAND)
         try:
             watch.reach(open_targets, 10)  # the dummy hand starts open
 
-            browser.call("Page.navigate", url=url)
             browser.wait_for(f"(document.body?.innerText ?? '').includes('hand {HAND}')", 45, "the hand's panel")
             browser.wait_for(
                 f"[...document.querySelectorAll('button')].some(b => b.innerText.trim() === {json.dumps(BUTTON)})",
@@ -244,6 +258,8 @@ def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_p
             assert tip_orange(hand_pixels(before, canvas)) > 40, "no fingertip drawn in the 3D view"
 
             browser.click_button(BUTTON)
+            browser.wait_for("/(sending|running) trig|succeeded/.test(document.body?.innerText ?? '')", 20,
+                             "the viewer to take the click")
             # Behaviour on the bus, not on the page: the dummy HAL's state reaches the action's pose.
             watch.reach(action.targets, 20)
             browser.wait_for("(document.body?.innerText ?? '').includes('succeeded')", 20, "the goal's result")

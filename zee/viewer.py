@@ -366,9 +366,12 @@ class Viewer:
         panel.catalog = catalog
         gui = self.server.gui
         with panel.folder:
-            # Only the first hand's list starts open: a second hand's panel stays in reach below it.
-            first = panel is next(iter(self.panels.values()), panel)
-            panel.actions_folder = gui.add_folder(f"actions ({len(catalog.actions)})", expand_by_default=first)
+            # One hand's list starts open, so that a second hand's panel stays in reach below it: the first hand
+            # drawn in 3D (the one the user looks at), else the first hand. Panels come in liveliness order,
+            # which is not the order the HALs were started in.
+            drawn = [p for hand, p in self.panels.items() if hand in self.scenes] or list(self.panels.values())
+            opened = panel is next(iter(drawn), panel)
+            panel.actions_folder = gui.add_folder(f"actions ({len(catalog.actions)})", expand_by_default=opened)
             with panel.actions_folder:
                 panel.buttons = []
                 for action in catalog.actions:
@@ -404,14 +407,21 @@ class Viewer:
         def on_feedback(feedback: GoalFeedback) -> None:
             panel.progress.value = float(feedback.progress)
 
+        log.info("%s: sending %s", panel.hand_id, what)
         try:
             client = self.client(panel.hand_id)
             goal_id = client.send(GraspGoal(action.name, list(action.elements), closure=closure), on_feedback)
             panel.result.content = f"running {what} (goal {goal_id})"
             result = client.wait(goal_id, GOAL_TIMEOUT_S)
         except bus.RpcError as exc:
+            log.info("%s: %s rejected: %s", panel.hand_id, what, exc)
             panel.result.content = f"**rejected**: {exc}"
             return
+        except Exception:  # a thread of its own: say what broke instead of dying unseen
+            log.exception("%s: %s failed", panel.hand_id, what)
+            panel.result.content = f"**failed** to send {what}; see the viewer's log"
+            return
+        log.info("%s: %s ended %s", panel.hand_id, what, result.status.value if result else "without a result")
         if result is None:
             panel.result.content = f"**no result** for {what} within {GOAL_TIMEOUT_S:.0f} s"
             return
