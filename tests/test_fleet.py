@@ -136,7 +136,17 @@ def test_goals_to_two_hands_on_two_hals_succeed_through_the_router(cluster: Flee
 
 
 def test_ls_lists_both_hands_with_kind_rate_and_catalog(cluster: Fleet, session: zenoh.Session) -> None:
-    rows = {r.hand: r for r in fleet.list_hands(session, window_s=1.0)}
+    # What this process receives meanwhile, counted by a subscriber of its own: a loaded host delivers fewer
+    # states, and `ls` must report what arrives, whatever that is.
+    received: dict[str, list[int]] = {hand: [] for hand in HANDS}
+    counters = [session.declare_subscriber(bus.KeySpace().hand(hand).state,
+                                           lambda _s, at=received[hand]: at.append(time.monotonic_ns()))
+                for hand in HANDS]
+    try:
+        rows = {r.hand: r for r in fleet.list_hands(session, window_s=1.0)}
+    finally:
+        for counter in counters:
+            counter.undeclare()
     assert set(rows) == set(HANDS)
     for hand, row in rows.items():
         with HandClient(session, hand) as client:
@@ -144,7 +154,10 @@ def test_ls_lists_both_hands_with_kind_rate_and_catalog(cluster: Fleet, session:
         assert row.hal_kind == "dummy"
         assert row.hal_rate_hz == 500.0
         # 500 Hz measured at the receiver, through the router, with six processes on two cores.
-        assert row.state_rate_hz is not None and 400 <= row.state_rate_hz <= 600, row
+        stamps = received[hand]
+        arriving = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+        assert row.state_rate_hz is not None and row.state_rate_hz <= 600, row
+        assert abs(row.state_rate_hz - arriving) < 0.2 * arriving + 20, (row, arriving)
         assert row.state_age_s is not None and 0 <= row.state_age_s < 0.5, row
         assert row.catalog_actions == catalog_size > 0
         assert row.commander

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import signal
@@ -243,7 +244,9 @@ def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunn
         pace = bare.pace()
     states = client.since(start_seq)
     seqs = [s.seq for s in states]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "gaps or reordering in the state stream"
+    # In order, never twice. A gap is a state the publisher dropped rather than block its loop (DROP congestion
+    # control: a busy receiver costs samples, never the HAL's timing); the rate assertions below bound them.
+    assert all(b > a for a, b in itertools.pairwise(seqs)), "reordered or repeated states in the stream"
     span_s = (states[-1].stamp_ns - states[0].stamp_ns) / 1e9
     rate = (len(states) - 1) / span_s
     assert all(s.hand == HAND and s.names == ["j1", "j2"] and not s.faults for s in states)

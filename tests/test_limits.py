@@ -196,9 +196,9 @@ def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tm
     actions = HandActions(info, catalog)
     seconds = []
     for i in range(3000):
-        start = time.perf_counter()
+        start = time.thread_time()  # CPU time of this thread: other processes' load does not count
         actions.define(chained(i))
-        seconds.append(time.perf_counter() - start)
+        seconds.append(time.thread_time() - start)
     first, last = statistics.median(seconds[:200]), statistics.median(seconds[-200:])
     assert last <= 2 * first, (first, last)  # it was linear: every define re-checked all the others
     # A file of a 3000-deep chain loads (the resolver no longer recurses per reference) into the same actions.

@@ -333,7 +333,9 @@ def test_zero_loss_under_a_normal_stop(tmp_path: Path, port: int) -> None:
     for h in hands:
         c = info.channels[SPACE.hand(h).state]
         assert c.gaps == 0 and 400 < c.rate_hz < 600
-        assert 0 < c.latency_ms["p50"] < 50  # log_time (receive) minus stamp_ns (publish)
+        # log_time (receive) minus stamp_ns (publish): a clock or unit mix-up is off by far more than a loaded
+        # host delays a sample (bench/record.py measures the latency itself)
+        assert 0 < c.latency_ms["p50"] < 1000
 
 
 @pytest.mark.process

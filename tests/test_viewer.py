@@ -249,7 +249,7 @@ def test_viewer_shows_the_live_hand_and_a_click_moves_it(browser: Browser, tmp_p
                 " return r.width > 200 ? [r.x, r.y, r.width, r.height] : null; })()", 30, "the 3D canvas")
 
             # The hand is drawn: its orange fingertips stand in the middle of the 3D view.
-            deadline = time.monotonic() + 30
+            deadline = time.monotonic() + 60  # software WebGL on a loaded host draws its first frames late
             while True:
                 before = browser.screenshot(tmp_path / "viewer-open.png")
                 if tip_orange(hand_pixels(before, canvas)) > 40 or time.monotonic() > deadline:

@@ -502,7 +502,9 @@ def test_ipc_v3a_timeout_release_1ms(tmp_path: Path) -> None:
             time.sleep(0.3)
             last = client.wait_state(1.0)
             period = (last.stamp - first.stamp) / (last.seq - first.seq)
-            assert 0.0008 < period < 0.002, period  # ~1 kHz
+            # ~1 kHz, well clear of the 5 ms default. A cycle's work (a state encoded and sent) is a good part of
+            # a millisecond here, so a loaded host stretches this loop more than a bare one: 2.0 ms seen at load 5.
+            assert 0.0008 < period < 0.0035, period
 
             # V3a extras, and the client-only 'status' alias.
             assert client.call("plugin_status", plugin="zmq_io") == {"state": "Running"}

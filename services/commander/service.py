@@ -509,7 +509,9 @@ class CommanderService:
         key = self.space.hand(slot.hand).goal_result(result.goal_id)
         payload, encoding = bus.encode_payload(result, self._format(slot, result.goal_id))
         slot.json_goals.discard(result.goal_id)
-        self.session.put(key, payload, encoding=encoding)
+        # Above the state and set-point streams: a receiver too slow for those drops their samples (DROP
+        # congestion control), and its result must not go with them.
+        self.session.put(key, payload, encoding=encoding, priority=zenoh.Priority.DATA_HIGH)
         log.info("%s: goal %s %s %s", slot.hand, result.goal_id, result.status.value, result.reason)
 
     @staticmethod
