@@ -67,12 +67,17 @@ def _env_paths(variable: str) -> list[Path]:
 
 @dataclass
 class PackageIndex:
-    """Where packages are looked for, and the packages found there (scanned once, lazily)."""
+    """Where packages are looked for, and the packages found there (scanned once, lazily). Each lookup is made
+    once and each package.xml read once: a description asks for the same packages from many files (Shadow's
+    URDF and SRDF 69 times from 21 files), and the searches around those files look at the same folders. One
+    index serves one hand load, so the next load sees packages added or renamed since."""
 
     package_paths: tuple[Path, ...] = ()
     ros_package_path: tuple[Path, ...] = ()
     ament_prefix_path: tuple[Path, ...] = ()
     _found: dict[str, Path] | None = field(default=None, repr=False)
+    _answers: dict[tuple[str, Path | None], Path | None] = field(default_factory=dict, repr=False, compare=False)
+    _names: dict[Path, str | None] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_env(cls, package_paths: Iterable[str | Path] = ()) -> PackageIndex:
@@ -89,6 +94,12 @@ class PackageIndex:
 
     def find(self, name: str, near: Path | None = None) -> Path | None:
         """The directory of package `name`, looked for as the module docstring says; `near` is the file."""
+        key = (name, near)
+        if key not in self._answers:
+            self._answers[key] = self._look_for(name, near)
+        return self._answers[key]
+
+    def _look_for(self, name: str, near: Path | None) -> Path | None:
         if (found := self._packages().get(name)) is not None:
             return found
         for prefix in self.ament_prefix_path:
@@ -98,7 +109,9 @@ class PackageIndex:
             return None
         by_folder = None
         for directory in neighbourhood(near):
-            if package_name(directory) == name:
+            if directory not in self._names:  # the files of one package search the same folders
+                self._names[directory] = package_name(directory)
+            if self._names[directory] == name:
                 return directory
             by_folder = by_folder or (directory if directory.name == name else None)
         return by_folder
