@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -26,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import zenoh
 
 from bench._load import MachineLoad
-from bench._process import interrupt
 from zee import access, bus, credentials
+from zee.lifecycle import stop
 
 ROOT = Path(__file__).resolve().parents[1]
 HAND = "five_finger"
@@ -97,7 +98,7 @@ def main() -> None:
                 alive = up.poll() is None
                 watch.close()
         finally:
-            interrupt(up)
+            stop(up, signal.SIGINT, 20.0)  # as a user stops it: Ctrl-C, then a kill if it hangs
         log = home / "state" / "zee" / "logs" / "commander.log"
         lost = log.read_text(errors="replace").count("HAL lost") if log.exists() else None
     print(load.describe(), file=sys.stderr)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -23,8 +24,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._load import MachineLoad
-from bench._process import interrupt
 from zee import bus
+from zee.lifecycle import stop
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,7 +47,7 @@ def start_up(tree: Path, home: Path, timeout: float) -> float:
                 break
         raise RuntimeError(f"{tree}: zee up not ready (exit code {up.poll()})")
     finally:
-        interrupt(up)
+        stop(up, signal.SIGINT, 20.0)  # as a user stops it: Ctrl-C, then a kill if it hangs
 
 
 def main() -> None:

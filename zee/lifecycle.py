@@ -16,6 +16,7 @@ import logging
 import os
 import runpy
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -26,7 +27,7 @@ from zee import bus
 from zee.discovery import settle
 from zee.errors import ZeeError
 
-__all__ = ["ENV_PARENT_FD", "AlreadyServed", "claim", "describe_alive", "watch_parent"]
+__all__ = ["ENV_PARENT_FD", "AlreadyServed", "claim", "describe_alive", "reap", "stop", "watch_parent"]
 
 log = logging.getLogger("zee.lifecycle")
 
@@ -64,6 +65,23 @@ def watch_parent(fd: int | None = None) -> None:
         _orphaned()
 
     threading.Thread(target=wait_for_eof, name="parent-watch", daemon=True).start()
+
+
+def reap(process: subprocess.Popen[bytes] | subprocess.Popen[str], timeout: float) -> int:
+    """Wait up to ``timeout`` for ``process`` to exit, SIGKILL it if it has not; its exit code."""
+    try:
+        return process.wait(timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.wait(5)
+
+
+def stop(process: subprocess.Popen[bytes] | subprocess.Popen[str], sig: int = signal.SIGTERM,
+         grace: float = 10.0) -> int:
+    """Ask ``process`` to stop with ``sig`` (unless it has exited), SIGKILL it ``grace`` seconds later."""
+    if process.poll() is None:
+        process.send_signal(sig)
+    return reap(process, grace)
 
 
 def describe_alive(session: zenoh.Session, keys: bus.HandKeys, service: str) -> str:

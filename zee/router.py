@@ -34,7 +34,7 @@ from typing import IO
 
 import zenoh
 
-from zee import bus
+from zee import bus, lifecycle
 
 __all__ = [
     "ACL_LOG_FILTER",
@@ -300,17 +300,7 @@ class RouterProcess:
 
     def stop(self, timeout: float = 10.0) -> int | None:
         """SIGTERM and wait (SIGKILL after ``timeout``); returns the exit code."""
-        process = self.process
-        if process is None:
-            return None
-        if process.poll() is None:
-            process.send_signal(signal.SIGTERM)
-            try:
-                process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(5)
-        return process.returncode
+        return None if self.process is None else lifecycle.stop(self.process, grace=timeout)
 
     def __enter__(self) -> RouterProcess:
         return self.start()

@@ -26,7 +26,7 @@ from pathlib import Path
 import zenoh
 
 from schemas.messages import HandState
-from zee import access, bus, credentials
+from zee import access, bus, credentials, lifecycle
 from zee.lifecycle import ENV_PARENT_FD
 
 STOP_GRACE_S = 1.5  # a service that did not stop this long after SIGTERM is killed
@@ -199,12 +199,7 @@ class Stack:
         process = self.services[name].process
         if process is None or process.poll() is not None:
             return None if process is None else process.returncode
-        process.send_signal(signal.SIGTERM)
-        try:
-            return process.wait(timeout)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            return process.wait(5)
+        return lifecycle.stop(process, grace=timeout)
 
     def stop_all(self, grace: float = STOP_GRACE_S) -> None:
         """SIGTERM every service at once, then the recorder (last, so that it keeps what the others say
@@ -219,11 +214,7 @@ class Stack:
                     running.append(service.process)
             deadline = time.monotonic() + grace
             for process in running:
-                try:
-                    process.wait(max(deadline - time.monotonic(), 0.01))
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait(5)
+                lifecycle.reap(process, max(deadline - time.monotonic(), 0.01))
 
     def wait_ready(self, hand: str, timeout: float = 30.0, services: Sequence[str] = ("hal", "commander")) -> None:
         """Block until `hand` has every named service alive (liveliness), or raise TimeoutError; a service
