@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import random
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from functools import cache
@@ -13,7 +17,7 @@ import zenoh
 from conftest import catalog, corpus_files, load_hand, seeded_catalogs
 
 from schemas import ActionCatalog, HandInfo
-from schemas.catalog import Composed, InnerAction, TimedStep, Trig
+from schemas.catalog import Composed, Generic, InnerAction, TimedStep, Trig
 from schemas.custom import (
     ComposedDefinition,
     Defined,
@@ -23,15 +27,24 @@ from schemas.custom import (
     GenericDefinition,
     TimedDefinition,
 )
-from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
-from services.extractor.custom import HandActions, definitions_path, read_definitions, write_definitions
+from schemas.messages import MSGPACK_ENCODER, ErrorReply, GoalResult, GoalStatus, GraspGoal
+from services.extractor.custom import (
+    EncodedCatalog,
+    HandActions,
+    definitions_path,
+    read_definitions,
+    write_definitions,
+)
+from services.extractor.definitions import DefinitionStore
 from zee import bus
 from zee.actions import Resolver
 from zee.bus import RpcError
+from zee.catalog_io import write_catalog
 from zee.client import HandClient
 from zee.hands import bundled
 from zee.stack import Stack
 
+ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.timeout(300)
 
 
@@ -150,6 +163,161 @@ def test_a_bad_file_changes_nothing(tmp_path: Path) -> None:
     assert good.read_bytes() == before and [a.name for a in actions.custom] == ["g"]
 
 
+# ------------------------------------------------------------------------------------------ persistence
+
+
+def generic(name: str, index_mcp: float = 0.1) -> GenericDefinition:
+    return GenericDefinition(name, {"index_mcp": index_mcp})
+
+
+def test_a_define_appends_to_the_journal_and_the_next_start_folds_it_in(tmp_path: Path) -> None:
+    info, catalog = hand("five_finger")
+    path = definitions_path(tmp_path, "five_finger")
+    write_definitions(path, [generic("a")])
+    before = path.read_bytes()
+    actions = HandActions(info, catalog, path)
+    assert actions.store is not None
+    for name in ("b", "c"):
+        actions.define(generic(name))
+    assert path.read_bytes() == before  # a define writes its own record, not the file
+    assert len(actions.store.journal.read_bytes().splitlines()) == 3  # the header, then one line per define
+    restarted = HandActions(info, catalog, path)
+    assert restarted.custom == actions.custom and not actions.store.journal.exists()
+    assert read_definitions(path) == [generic("a"), generic("b"), generic("c")]
+
+
+def test_an_append_cut_short_at_any_byte_is_no_append(tmp_path: Path) -> None:
+    """What a kill -9 in the middle of a define leaves: the set before it, never a broken file."""
+    info, catalog = hand("five_finger")
+    path = definitions_path(tmp_path, "five_finger")
+    actions = HandActions(info, catalog, path)
+    assert actions.store is not None
+    actions.define(generic("a"))  # creates the journal (its header and this record in one write)
+    one = actions.store.journal.read_bytes()
+    actions.define(generic("b"))
+    two = actions.store.journal.read_bytes()
+    for cut in range(len(two) + 1):
+        actions.store.journal.write_bytes(two[:cut])
+        expected = [] if cut < len(one) else ["a"] if cut < len(two) else ["a", "b"]
+        assert [d.name for d in DefinitionStore(path).load()] == expected, cut
+    # The next define drops an append cut short rather than writing after it.
+    actions.store.journal.write_bytes(two[:-3])
+    store = DefinitionStore(path)
+    assert [d.name for d in store.load()] == ["a"]
+    store.append(generic("c"))
+    assert [d.name for d in DefinitionStore(path).load()] == ["a", "c"]
+    # A damaged line (a flipped byte) ends the journal there: what precedes it counts, nothing after it.
+    damaged = bytearray(actions.store.journal.read_bytes())
+    damaged[-5] ^= 0x01
+    actions.store.journal.write_bytes(bytes(damaged))
+    assert [d.name for d in DefinitionStore(path).load()] == ["a"]
+
+
+def test_a_journal_of_another_version_of_the_file_is_ignored(tmp_path: Path) -> None:
+    """Replace and undefine rewrite the file: a journal left behind (a kill before its removal) or a file
+    edited by hand since the journal was written do not bring back what was replaced or removed."""
+    info, catalog = hand("five_finger")
+    path = definitions_path(tmp_path, "five_finger")
+    actions = HandActions(info, catalog, path)
+    assert actions.store is not None
+    for name in ("a", "b", "c"):
+        actions.define(generic(name))
+    journal = actions.store.journal.read_bytes()
+    actions.undefine("b")
+    actions.define(generic("a", 0.5), replace=True)
+    assert not actions.store.journal.exists()
+    actions.store.journal.write_bytes(journal)  # as if killed between the file's rename and the removal
+    assert DefinitionStore(path).load() == [generic("a", 0.5), generic("c")]
+    # Journaled actions only, all undefined: the file already holds the new set, so the journal must go.
+    actions = HandActions(info, catalog, path)
+    actions.define(generic("d"))
+    actions.undefine("d")
+    assert DefinitionStore(path).load() == [generic("a", 0.5), generic("c")]
+    assert HandActions(info, catalog, path).definitions == [generic("a", 0.5), generic("c")]
+
+
+# A process defining, replacing and undefining in a loop, saying what it is about to make the set and when
+# that is done; the test kills it with SIGKILL at random moments.
+DEFINER = """
+import sys
+from pathlib import Path
+import msgspec
+from schemas.custom import GenericDefinition
+from services.extractor.custom import HandActions
+from zee.catalog_io import read_catalog
+from zee.model import HandModel
+from zee.hands import bundled
+
+info = HandModel(*bundled()["five_finger"]).info("five_finger")
+actions = HandActions(info, read_catalog(Path(sys.argv[1])), Path(sys.argv[2]))
+assert actions.file_error is None, actions.file_error
+i = 1 + max((int(d.name[1:]) for d in actions.definitions), default=-1)  # names never used before
+while True:
+    names = [d.name for d in actions.definitions]
+    if i % 7 == 3 and names:
+        definitions = [d if d.name != names[0] else GenericDefinition(d.name, {"index_mcp": i / 1000})
+                       for d in actions.definitions]
+        op = lambda: actions.define(definitions[0], replace=True)
+    elif i % 11 == 5 and names:
+        definitions = actions.definitions[:-1]
+        op = lambda: actions.undefine(names[-1])
+    else:
+        definitions = [*actions.definitions, GenericDefinition(f"d{i}", {"index_mcp": 0.1})]
+        op = lambda: actions.define(definitions[-1])
+    print("try", msgspec.json.encode(definitions).decode(), flush=True)
+    op()
+    print("done", msgspec.json.encode(actions.definitions).decode(), flush=True)
+    i += 1
+"""
+
+
+@pytest.mark.process
+def test_a_kill_at_any_moment_leaves_the_old_set_or_the_new(tmp_path: Path) -> None:
+    info, catalog = hand("five_finger")
+    catalog_path = write_catalog(catalog, tmp_path)[0]
+    path = definitions_path(tmp_path, "five_finger")
+    rng = random.Random(18)
+    for _kill in range(8):
+        child = subprocess.Popen([sys.executable, "-c", DEFINER, str(catalog_path), str(path)], cwd=ROOT,
+                                 stdout=subprocess.PIPE, text=True)
+        assert child.stdout is not None
+        lines = [child.stdout.readline()]  # started (the start folds in what the last one journaled)
+        time.sleep(rng.uniform(0.0, 0.3))
+        child.send_signal(signal.SIGKILL)
+        lines += child.stdout.readlines()
+        assert child.wait() == -signal.SIGKILL  # killed, not failed
+        done = next((line.split(" ", 1)[1] for line in reversed(lines) if line.startswith("done ")), None)
+        tried = next((line.split(" ", 1)[1] for line in reversed(lines) if line.startswith("try ")), None)
+        loaded = HandActions(info, catalog, path)
+        assert loaded.file_error is None, loaded.file_error
+        now = msgspec.json.encode(loaded.definitions).decode()
+        assert now in {done and done.strip(), tried and tried.strip()} or (done is None and tried is None), lines[-2:]
+    assert len(loaded.definitions) > 5  # the loop got somewhere
+
+
+def test_the_kept_catalog_encoding_is_the_catalog_encoded(tmp_path: Path) -> None:
+    info, catalog = hand("five_finger")
+    actions = HandActions(info, catalog, definitions_path(tmp_path, "five_finger"))
+    assert actions.catalog_msgpack() == MSGPACK_ENCODER.encode(actions.catalog())
+    for i in range(20):
+        actions.define(generic(f"g{i}"))
+    assert actions.catalog_msgpack() == MSGPACK_ENCODER.encode(actions.catalog())
+    actions.define(generic("g3", 0.5), replace=True)
+    actions.undefine("g5")
+    assert actions.catalog_msgpack() == MSGPACK_ENCODER.encode(actions.catalog())
+    assert msgspec.msgpack.decode(actions.catalog_msgpack(), type=ActionCatalog) == actions.catalog()
+
+
+@pytest.mark.parametrize("count", [0, 15, 16, 65535, 65536])  # where msgpack's array header changes form
+def test_a_kept_catalog_encoding_is_the_catalog_encoded_at_any_size(count: int) -> None:
+    _, primitives = hand("five_finger")
+    actions = [Generic(f"g{i}", [], {"j": i / 7}) for i in range(count)]
+    catalog = msgspec.structs.replace(primitives, actions=actions[:count // 2])
+    encoded = EncodedCatalog(catalog)
+    encoded.extend(actions[count // 2:])
+    assert bytes(encoded) == MSGPACK_ENCODER.encode(msgspec.structs.replace(catalog, actions=actions))
+
+
 # -------------------------------------------------------------------------------------- on a running stack
 
 
@@ -184,7 +352,7 @@ def test_runtime_definition_service_in_order(tmp_path: Path) -> None:
         assert ask(session, define, generic("point", {"index_mcp": 0.2})).code == "exists"
         assert ask(session, define, generic("hook", {"index_joint_9": 0.2})).code == "unknown_element"
         ask(session, define, generic("hook", {"index_pip": 1.2, "middle_pip": 1.2}))
-        assert "hook" in definitions_path(tmp_path, "ff").read_text()
+        assert [d.name for d in DefinitionStore(definitions_path(tmp_path, "ff")).load()] == ["point", "hook"]
 
         stack.stop("extractor")  # survives a restart
         stack.extractor(source, catalogs=tmp_path)

@@ -193,18 +193,23 @@ def test_a_definition_with_too_many_inner_actions_is_refused_at_decode() -> None
 @pytest.mark.slow
 def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tmp_path: Path) -> None:
     info, catalog = five_finger
-    actions = HandActions(info, catalog)
+    actions = HandActions(info, catalog, tmp_path / "five_finger.actions.yaml")
     seconds = []
     for i in range(3000):
         start = time.perf_counter()
-        actions.define(chained(i))
+        actions.define(chained(i))  # validated and persisted
+        actions.catalog_msgpack()  # and the catalog encoded, as the extractor publishes it
         seconds.append(time.perf_counter() - start)
     first, last = statistics.median(seconds[:200]), statistics.median(seconds[-200:])
-    assert last <= 2 * first, (first, last)  # it was linear: every define re-checked all the others
+    # It was linear: every define re-checked all the others, then rewrote the whole file and re-encoded the
+    # whole catalog.
+    assert last <= 2 * first, (first, last)
     # A file of a 3000-deep chain loads (the resolver no longer recurses per reference) into the same actions.
-    path = tmp_path / "five_finger.actions.yaml"
+    path = tmp_path / "whole" / "five_finger.actions.yaml"
     write_definitions(path, actions.definitions)
     assert HandActions(info, catalog, path).custom == actions.custom
+    # So does the journal of those 3000 defines.
+    assert HandActions(info, catalog, tmp_path / "five_finger.actions.yaml").custom == actions.custom
 
 
 def test_the_definition_file_written_from_fragments_is_the_file_written_whole(five_finger, tmp_path: Path) -> None:
@@ -217,8 +222,10 @@ def test_the_definition_file_written_from_fragments_is_the_file_written_whole(fi
     info, catalog = five_finger
     persisted = HandActions(info, catalog, tmp_path / "five_finger.actions.yaml")
     for definition in definitions:
-        persisted.define(definition)
+        persisted.define(definition)  # journaled
     write_definitions(path, definitions)
+    restarted = HandActions(info, catalog, tmp_path / "five_finger.actions.yaml")  # folds the journal in
+    assert restarted.definitions == definitions and not restarted.store.journal.exists()
     assert (tmp_path / "five_finger.actions.yaml").read_text() == path.read_text()
 
 

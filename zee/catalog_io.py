@@ -88,6 +88,11 @@ def read_structured(path: Path, type_: type[T]) -> T:
         raw = path.read_bytes()
     except OSError as exc:
         raise CatalogFileError(f"cannot read: {exc.strerror}", path) from None
+    return parse_structured(raw, path, type_)
+
+
+def parse_structured(raw: bytes, path: Path, type_: type[T]) -> T:
+    """`raw`, the content of `path` (YAML or JSON by its extension), decoded into `type_`; typed error."""
     try:
         if path.suffix == ".json":
             return msgspec.json.decode(raw, type=type_)

@@ -3,7 +3,8 @@
 For every hand it loads the URDF + SRDF, reads `<hand>.catalog.yaml` from the catalog directory when it was
 extracted from the same files (same SHA-256), else extracts and writes it, then publishes HandInfo on
 `zee/<hand>/model` and the ActionCatalog on `zee/<hand>/catalog` through cached publishers, and answers
-`get` on the same keys (msgpack, or JSON when asked in JSON). `publish_catalog` republishes a changed one.
+`get` on the same keys (msgpack, or JSON when asked in JSON). `publish_catalog` republishes a changed one,
+from the kept msgpack of its actions (a define costs the same with 3 or 3000 actions already defined).
 """
 
 from __future__ import annotations
@@ -116,6 +117,7 @@ class ExtractorService:
         self._lock = threading.Lock()
         self.models: dict[str, HandInfo] = {}
         self.catalogs: dict[str, ActionCatalog] = {}
+        self._catalog_msgpack: dict[str, bytes] = {}  # what was last published: `get`s in msgpack get it too
         self.actions: dict[str, HandActions] = {}
         self.hands: dict[str, HandModel] = {}
         self._publishers: dict[str, zenoh.ext.AdvancedPublisher] = {}
@@ -127,14 +129,23 @@ class ExtractorService:
             primitives = load_catalog(hand_id, hand, catalog_dir)
             path = definitions_path(catalog_dir, hand_id) if catalog_dir is not None else None
             self.actions[hand_id] = HandActions(self.models[hand_id], primitives, path)
-            self.catalogs[hand_id] = self.actions[hand_id].catalog()  # before anything can ask for it
+            self._catalog_changed(hand_id)  # before anything can ask for it
             self._serve(hand_id)
-            self.publish_catalog(self.catalogs[hand_id])
+            self.publish_catalog(hand_id)
             log.info("%s: serving %d actions (%s)", hand_id, len(self.catalogs[hand_id].actions), hand.choice.reason)
 
     def _serve(self, hand: str) -> None:
         keys = self.space.hand(hand)
-        for key, get in ((keys.model, lambda: self.models[hand]), (keys.catalog, lambda: self.catalogs[hand])):
+
+        def model(fmt: bus.WireFormat) -> tuple[bytes, zenoh.Encoding]:
+            return bus.encode_payload(self.models[hand], fmt)
+
+        def catalog(fmt: bus.WireFormat) -> tuple[bytes, zenoh.Encoding]:  # no lock: a define never delays it
+            if fmt == "msgpack":
+                return self._catalog_msgpack[hand], bus.MSGPACK
+            return bus.encode_payload(self.catalogs[hand], fmt)
+
+        for key, get in ((keys.model, model), (keys.catalog, catalog)):
             self._publishers[key] = bus.declare_latched_publisher(self.session, key)
             self._declared.append(self.session.declare_queryable(key, self._getter(key, get), complete=True))
         self._declared.append(bus.declare_rpc(self.session, keys.rpc("define"), DefinitionRequest,
@@ -148,11 +159,12 @@ class ExtractorService:
         self._publishers[keys.model].put(bus.encode_payload(self.models[hand])[0])
 
     @staticmethod
-    def _getter(key: str, get: Callable[[], object]) -> Callable[[zenoh.Query], None]:
+    def _getter(key: str, get: Callable[[bus.WireFormat], tuple[bytes, zenoh.Encoding]]
+                ) -> Callable[[zenoh.Query], None]:
         def handler(query: zenoh.Query) -> None:
             try:
                 fmt = bus.wire_format(query.encoding, b"" if query.payload is None else query.payload.to_bytes())
-                payload, encoding = bus.encode_payload(get(), fmt)
+                payload, encoding = get(fmt)
                 query.reply(key, payload, encoding=encoding)
             except Exception:  # never into Zenoh
                 log.exception("serving %s failed", key)
@@ -163,7 +175,8 @@ class ExtractorService:
         """rpc/define: validate, persist and publish one custom action."""
         with self._lock:
             action = self.actions[hand].define(definition, replace)
-        self.publish_catalog(self.actions[hand].catalog())
+            self._catalog_changed(hand)
+        self.publish_catalog(hand)
         log.info("%s: defined %s '%s'", hand, type(action).__struct_config__.tag, action.name)
         return Defined(hand, action, self.actions[hand].path is not None)
 
@@ -171,24 +184,32 @@ class ExtractorService:
         """rpc/undefine: remove one custom action, persist and publish the catalog without it."""
         with self._lock:
             self.actions[hand].undefine(name)
-        self.publish_catalog(self.actions[hand].catalog())
+            self._catalog_changed(hand)
+        self.publish_catalog(hand)
         log.info("%s: undefined '%s'", hand, name)
         return Undefined(hand, name, self.actions[hand].path is not None)
 
     def describe(self, hand: str, request: DescribeRequest) -> Described:
         return Described(hand, self.actions[hand].describe(request.name, request.elements))
 
-    def publish_catalog(self, catalog: ActionCatalog) -> None:
-        """Make `catalog` the hand's current one and publish it to every subscriber."""
+    def _catalog_changed(self, hand: str) -> None:
+        """Take the hand's catalog as its actions now stand (``_lock`` held, or nothing serving yet)."""
+        self.catalogs[hand] = self.actions[hand].catalog()
+        self._catalog_msgpack[hand] = self.actions[hand].catalog_msgpack()
+
+    def publish_catalog(self, hand: str) -> None:
+        """Publish the hand's current catalog to every subscriber."""
         with self._lock:
-            self.catalogs[catalog.hand] = catalog
-            self._publishers[self.space.hand(catalog.hand).catalog].put(bus.encode_payload(catalog)[0])
+            self._publishers[self.space.hand(hand).catalog].put(self._catalog_msgpack[hand])
 
     def close(self) -> None:
         for item in self._declared:
             item.undeclare()
         for publisher in self._publishers.values():
             publisher.undeclare()
+        with self._lock:
+            for actions in self.actions.values():
+                actions.compact()  # a clean stop leaves each definition file whole, with no journal
 
 
 def build_parser() -> argparse.ArgumentParser:
