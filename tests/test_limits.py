@@ -13,18 +13,26 @@ from pathlib import Path
 
 import msgspec
 import pytest
-from conftest import catalog, eventually
+import zenoh
+from conftest import catalog, eventually, seeded_catalogs
 from handtext import SRDF, URDF, write_hand
 
 from schemas.catalog import InnerAction
-from schemas.custom import ComposedDefinition, DefinitionRequest, Described, GenericDefinition
-from services.extractor.custom import HandActions, definition_yaml, definitions_text, write_definitions
+from schemas.custom import ComposedDefinition, Defined, DefinitionRequest, Described, GenericDefinition
+from services.extractor.custom import (
+    HandActions,
+    definition_yaml,
+    definitions_path,
+    definitions_text,
+    write_definitions,
+)
 from zee import bus
 from zee.bus import RpcError
 from zee.errors import BadExpression, DegenerateMesh, LimitExceeded
 from zee.expr import ExpressionError, compile_expression
 from zee.hands import bundled
 from zee.model import HandModel
+from zee.stack import Stack
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -210,6 +218,42 @@ def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tm
     assert HandActions(info, catalog, path).custom == actions.custom
     # So does the journal of those 3000 defines.
     assert HandActions(info, catalog, tmp_path / "five_finger.actions.yaml").custom == actions.custom
+
+
+
+@pytest.mark.process
+def test_over_zenoh_a_define_with_3000_definitions_costs_no_more_than_twice_one_with_none(tmp_path: Path) -> None:
+    """End to end: a query to a real extractor process (validation, persistence, the catalog published to a
+    subscriber, the reply). One hand holds 2800 definitions, another none; defines alternate between them, so
+    both are timed under the same load."""
+    five = bundled()["five_finger"]
+    write_definitions(definitions_path(seeded_catalogs(tmp_path, {"full": "bundled:five_finger",
+                                                                  "empty": "bundled:five_finger"}), "full"),
+                      [chained(i) for i in range(2800)])
+    with Stack(bus.free_port()) as stack:
+        assert stack.session is not None
+        stack.extractor(f"full={five[0]},{five[1]}", f"empty={five[0]},{five[1]}", catalogs=tmp_path)
+        stack.wait_ready("full", 60, services=("extractor",))
+        stack.wait_ready("empty", 60, services=("extractor",))
+        catalogs: dict[str, bytes] = {}
+
+        def on_catalog(sample: zenoh.Sample) -> None:
+            catalogs[str(sample.key_expr).split("/")[1]] = sample.payload.to_bytes()
+
+        listener = bus.declare_latched_subscriber(stack.session, "zee/*/catalog", on_catalog)
+        seconds: dict[str, list[float]] = {"full": [], "empty": []}
+        for i in range(200):
+            for hand, index in (("full", 2800 + i), ("empty", i)):
+                start = time.perf_counter()
+                bus.call(stack.session, f"zee/{hand}/rpc/define", DefinitionRequest(chained(index)), Defined,
+                         timeout=10)
+                seconds[hand].append(time.perf_counter() - start)
+        full, empty = statistics.median(seconds["full"]), statistics.median(seconds["empty"])
+        assert full <= 2 * empty, (full, empty)  # it was 4x: the whole file rewritten, the whole catalog encoded
+        primitives = len(catalog("bundled:five_finger").actions)
+        assert eventually(lambda: len(msgspec.msgpack.decode(catalogs.get("full", b"\x80"), type=dict).get(
+            "actions", [])) == primitives + 3000)
+        listener.undeclare()
 
 
 def test_the_definition_file_written_from_fragments_is_the_file_written_whole(five_finger, tmp_path: Path) -> None:
