@@ -295,6 +295,47 @@ def test_a_kill_at_any_moment_leaves_the_old_set_or_the_new(tmp_path: Path) -> N
     assert len(loaded.definitions) > 5  # the loop got somewhere
 
 
+# A process whose file size limit (RLIMIT_FSIZE, as a full disk would) stops a define's append halfway.
+FULL_DISK = """
+import resource, signal, sys
+from pathlib import Path
+from schemas.custom import GenericDefinition
+from services.extractor.custom import HandActions
+from zee.catalog_io import read_catalog
+from zee.errors import RpcError
+from zee.hands import bundled
+from zee.model import HandModel
+
+info = HandModel(*bundled()["five_finger"]).info("five_finger")
+actions = HandActions(info, read_catalog(Path(sys.argv[1])), Path(sys.argv[2]))
+actions.define(GenericDefinition("a", {"index_mcp": 0.1}))
+journal, catalog = actions.store.journal.read_bytes(), actions.catalog_msgpack()
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails (EFBIG) instead of the process
+resource.setrlimit(resource.RLIMIT_FSIZE, (len(journal) + 10, resource.RLIM_INFINITY))
+try:
+    actions.define(GenericDefinition("b", {"index_mcp": 0.2}))
+except RpcError as exc:
+    print(exc.code, exc.message)
+print(actions.store.journal.read_bytes() == journal, actions.catalog_msgpack() == catalog)
+resource.setrlimit(resource.RLIMIT_FSIZE, (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+actions.define(GenericDefinition("b", {"index_mcp": 0.2}))  # room again: the same define now works
+"""
+
+
+@pytest.mark.process
+def test_a_define_that_cannot_be_written_says_so_and_changes_nothing(tmp_path: Path) -> None:
+    _, catalog = hand("five_finger")
+    path = definitions_path(tmp_path, "five_finger")
+    done = subprocess.run([sys.executable, "-c", FULL_DISK, str(write_catalog(catalog, tmp_path)[0]), str(path)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    refused, unchanged = done.stdout.splitlines()
+    assert refused.startswith("internal hand five_finger: cannot write ") and refused.endswith(
+        "File too large; nothing changed"), refused
+    assert unchanged == "True True"  # the half-written record was taken back; the catalog is as it was
+    assert DefinitionStore(path).load() == [generic("a"), generic("b", 0.2)]
+
+
 def test_the_kept_catalog_encoding_is_the_catalog_encoded(tmp_path: Path) -> None:
     info, catalog = hand("five_finger")
     actions = HandActions(info, catalog, definitions_path(tmp_path, "five_finger"))

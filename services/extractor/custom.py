@@ -11,7 +11,8 @@ is the kept encoding of every action with the new one's appended, not an encodin
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import msgspec
@@ -115,7 +116,7 @@ class HandActions:
             if at is not None:
                 definitions, fragments = list(self.definitions), list(self._fragments)
                 definitions[at], fragments[at] = definition, definition_yaml(definition)
-                return self._rewrite(definitions, fragments)[at]
+                return self._rewrite(definitions, fragments, self.resolver.resolve(definitions))[at]
         try:
             DEFINITIONS.check(len(self.definitions) + 1)
         except LimitExceeded as exc:
@@ -123,7 +124,8 @@ class HandActions:
         action = self.resolver.add(definition)  # raises before anything changes
         fragment = definition_yaml(definition)
         if self.store is not None:
-            self.store.append(definition)
+            with self._persisting():
+                self.store.append(definition)
         self.definitions.append(definition)
         self.custom.append(action)
         self._fragments.append(fragment)
@@ -141,23 +143,34 @@ class HandActions:
                 raise RpcError(ErrorCode.BAD_REQUEST, f"'{name}' is a primitive action: only custom ones can go")
             known = ", ".join(d.name for d in self.definitions) or "none"
             raise RpcError(ErrorCode.UNKNOWN_ACTION, f"no custom action '{name}' (custom: {known})")
+        definitions = [*self.definitions[:at], *self.definitions[at + 1:]]
         try:
-            self._rewrite([*self.definitions[:at], *self.definitions[at + 1:]],
-                          [*self._fragments[:at], *self._fragments[at + 1:]])
+            custom = self.resolver.resolve(definitions)
         except RpcError as exc:
             raise RpcError(ErrorCode.BAD_REQUEST, f"cannot undefine '{name}': {exc.message}") from None
+        self._rewrite(definitions, [*self._fragments[:at], *self._fragments[at + 1:]], custom)
 
-    def _rewrite(self, definitions: list[Definition], fragments: list[str]) -> list[AnyAction]:
-        """Make ``definitions`` (with their YAML ``fragments``) the whole list (a replace, an undefine): all
-        resolved again, as a file is, and nothing changed if one fails; then persisted as a whole file."""
-        custom = self.resolver.resolve(definitions)
+    def _rewrite(self, definitions: list[Definition], fragments: list[str],
+                 custom: list[AnyAction]) -> list[AnyAction]:
+        """Make ``definitions`` (with their YAML ``fragments``, resolved again as a whole file is: ``custom``)
+        the whole list (a replace, an undefine), persisted as a whole file; nothing changed if that fails."""
         if self.store is not None:
-            self.store.rewrite(definitions_text(fragments))
+            with self._persisting():
+                self.store.rewrite(definitions_text(fragments))
         resolver = Resolver(self.resolver.info, self.primitives.actions)
         resolver.adopt(custom)
         self.resolver, self.definitions, self.custom, self._fragments = resolver, definitions, custom, fragments
         self._encoded = EncodedCatalog(self.catalog())
         return custom
+
+    @contextmanager
+    def _persisting(self) -> Iterator[None]:
+        """A failed write (a full disk, a read-only directory) as a reply that says so; nothing changed."""
+        try:
+            yield
+        except OSError as exc:
+            raise RpcError(ErrorCode.INTERNAL, f"hand {self.primitives.hand}: cannot write "
+                           f"{exc.filename or self.path}: {exc.strerror or exc}; nothing changed") from None
 
     def describe(self, name: str, elements: Sequence[str] | None) -> list[AnyAction]:
         wanted = None if elements is None else sorted(elements)
