@@ -36,6 +36,7 @@ from services.extractor.custom import (
     write_definitions,
 )
 from services.extractor.definitions import DefinitionStore
+from services.extractor.service import ExtractorService, HandSource
 from zee import bus
 from zee.actions import Resolver
 from zee.bus import RpcError
@@ -234,6 +235,28 @@ def test_a_journal_of_another_version_of_the_file_is_ignored(tmp_path: Path) -> 
     actions.undefine("d")
     assert DefinitionStore(path).load() == [generic("a", 0.5), generic("c")]
     assert HandActions(info, catalog, path).definitions == [generic("a", 0.5), generic("c")]
+
+
+@pytest.mark.process
+def test_the_extractor_serves_the_kept_catalog_and_a_clean_stop_leaves_the_file_whole(tmp_path: Path) -> None:
+    five = bundled()["five_finger"]
+    seeded_catalogs(tmp_path, {"ff": "bundled:five_finger"})
+    with bus.open_session(bus.peer_config([bus.loopback(bus.free_port())])) as session:
+        service = ExtractorService(session, [HandSource.parse(f"ff={five[0]},{five[1]}")], tmp_path)
+        try:
+            for name in ("a", "b", "c"):
+                service.define("ff", generic(name))
+            service.undefine("ff", "b")
+            got = bus.call(session, "zee/ff/catalog", None, ActionCatalog)  # a `get`, in msgpack
+            assert got == service.catalogs["ff"] and [a.name for a in got.actions[-2:]] == ["a", "c"]
+            json_got = bus.call(session, "zee/ff/catalog", None, ActionCatalog, fmt="json")
+            assert json_got == got
+            service.define("ff", generic("d"))
+            assert DefinitionStore(definitions_path(tmp_path, "ff")).journal.exists()
+        finally:
+            service.close()
+    assert read_definitions(definitions_path(tmp_path, "ff")) == [generic("a"), generic("c"), generic("d")]
+    assert not DefinitionStore(definitions_path(tmp_path, "ff")).journal.exists()
 
 
 # A process defining, replacing and undefining in a loop, saying what it is about to make the set and when
