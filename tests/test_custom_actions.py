@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import random
 import signal
 import subprocess
@@ -214,7 +215,8 @@ def test_an_append_cut_short_at_any_byte_is_no_append(tmp_path: Path) -> None:
     assert [d.name for d in DefinitionStore(path).load()] == ["a"]
 
 
-def test_a_journal_of_another_version_of_the_file_is_ignored(tmp_path: Path) -> None:
+def test_a_journal_of_another_version_of_the_file_is_ignored(tmp_path: Path,
+                                                             caplog: pytest.LogCaptureFixture) -> None:
     """Replace and undefine rewrite the file: a journal left behind (a kill before its removal) or a file
     edited by hand since the journal was written do not bring back what was replaced or removed."""
     info, catalog = hand("five_finger")
@@ -235,6 +237,12 @@ def test_a_journal_of_another_version_of_the_file_is_ignored(tmp_path: Path) -> 
     actions.undefine("d")
     assert DefinitionStore(path).load() == [generic("a", 0.5), generic("c")]
     assert HandActions(info, catalog, path).definitions == [generic("a", 0.5), generic("c")]
+    # The file edited by hand after a crash left a journal: the file wins, and the log names what was not loaded.
+    actions.store.journal.write_bytes(journal)  # extends the file as it was before the edit
+    write_definitions(path, [generic("e")])
+    with caplog.at_level(logging.WARNING, logger="zee.extractor"):
+        assert DefinitionStore(path).load() == [generic("e")]
+    assert "(edited since?): not loaded: a, b, c" in caplog.text
 
 
 @pytest.mark.process

@@ -61,6 +61,7 @@ class JournalHeader(msgspec.Struct, forbid_unknown_fields=True):
 
     extends: str
     sha256: str
+    version: int = 1
 
 
 _HEADER = msgspec.json.Decoder(JournalHeader)
@@ -137,8 +138,8 @@ class DefinitionStore:
             known = {d.name for d in in_file}  # folded into the file already, or the file was edited since
             lost = [d.name for d in definitions if d.name not in known]
             if lost:
-                log.warning("%s extends another version of %s: ignored, with %s", self.journal, self.path.name,
-                            ", ".join(lost))
+                log.warning("%s extends another version of %s (edited since?): not loaded: %s", self.journal,
+                            self.path.name, ", ".join(lost))
             return []
         self.journaled = len(definitions)
         self._journal_bytes = sum(len(r) + 10 for r in records)  # 8 hex digits, a space, a newline
