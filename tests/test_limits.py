@@ -220,7 +220,6 @@ def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tm
     assert HandActions(info, catalog, tmp_path / "five_finger.actions.yaml").custom == actions.custom
 
 
-
 @pytest.mark.process
 def test_over_zenoh_a_define_with_3000_definitions_costs_no_more_than_twice_one_with_none(tmp_path: Path) -> None:
     """End to end: a query to a real extractor process (validation, persistence, the catalog published to a
@@ -249,7 +248,7 @@ def test_over_zenoh_a_define_with_3000_definitions_costs_no_more_than_twice_one_
                          timeout=10)
                 seconds[hand].append(time.perf_counter() - start)
         full, empty = statistics.median(seconds["full"]), statistics.median(seconds["empty"])
-        assert full <= 2 * empty, (full, empty)  # it was 4x: the whole file rewritten, the whole catalog encoded
+        assert full <= 2 * empty, (full, empty)  # 3x on main: the whole file rewritten, the whole catalog encoded
         primitives = len(catalog("bundled:five_finger").actions)
         assert eventually(lambda: len(msgspec.msgpack.decode(catalogs.get("full", b"\x80"), type=dict).get(
             "actions", [])) == primitives + 3000)
