@@ -68,7 +68,8 @@ def run(tree: Path, home: Path, definitions: int, subscriber: bool) -> dict[str,
     catalogs = home / "catalogs"
     catalogs.mkdir(parents=True)
     with Stack(bus.free_port(), log_dir=home / "logs", env={"PYTHONPATH": str(tree)}) as stack:
-        assert stack.session is not None
+        session = stack.session
+        assert session is not None
         service = stack.extractor(*(f"{hand}={five[0]},{five[1]}" for hand in (HAND, FRESH)), catalogs=catalogs)
         stack.wait_ready(HAND, 60, services=("extractor",))
         stack.wait_ready(FRESH, 60, services=("extractor",))
@@ -79,12 +80,12 @@ def run(tree: Path, home: Path, definitions: int, subscriber: bool) -> dict[str,
         def on_catalog(_sample: zenoh.Sample) -> None:
             received[0] += 1
 
-        listener = (bus.declare_latched_subscriber(stack.session, bus.KeySpace().hand(HAND).catalog, on_catalog)
+        listener = (bus.declare_latched_subscriber(session, bus.KeySpace().hand(HAND).catalog, on_catalog)
                     if subscriber else None)
 
         def define(hand: str, i: int) -> float:
             start = time.perf_counter()
-            bus.call(stack.session, bus.KeySpace().hand(hand).rpc("define"), DefinitionRequest(chained(i)), Defined,
+            bus.call(session, bus.KeySpace().hand(hand).rpc("define"), DefinitionRequest(chained(i)), Defined,
                      timeout=10)
             return time.perf_counter() - start
 
