@@ -204,10 +204,10 @@ def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tm
     actions = HandActions(info, catalog, tmp_path / "five_finger.actions.yaml")
     seconds = []
     for i in range(3000):
-        start = time.perf_counter()
+        start = time.thread_time()  # CPU time of this thread: other processes' load does not count
         actions.define(chained(i))  # validated and persisted
         actions.catalog_msgpack()  # and the catalog encoded, as the extractor publishes it
-        seconds.append(time.perf_counter() - start)
+        seconds.append(time.thread_time() - start)
     first, last = statistics.median(seconds[:200]), statistics.median(seconds[-200:])
     # It was linear: every define re-checked all the others, then rewrote the whole file and re-encoded the
     # whole catalog.
