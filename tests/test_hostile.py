@@ -229,7 +229,7 @@ def test_forged_stalled_and_fatal_states_change_no_outcome(stack: Stack, attacke
     assert result is not None and result.status == GoalStatus.SUCCEEDED, result
     assert forged_s > 0.7 * baseline_s, (forged_s, baseline_s)
     assert result.positions["middle_mcp"] == pytest.approx(baseline.positions["middle_mcp"], abs=0.02)
-    assert eventually(lambda: len(commander_log(stack, "state")) >= 2, timeout=20)  # a loaded host logs late
+    assert eventually(lambda: len(commander_log(stack, "state")) >= 2, timeout=20), commander_log(stack, "")
     lines = commander_log(stack, "state")
     assert len(lines) == 2, lines  # the raw session and the one naming itself: once each
     assert client.grasp(GraspGoal("trig", ["middle"], closure=0.0), timeout=20).status == GoalStatus.SUCCEEDED
