@@ -71,3 +71,37 @@ def test_no_certificate_outside_the_limits_or_without_room() -> None:
     clearance.record(pair, full, 0.01)
     assert clearance.apart(pair, full) and not clearance.apart(pair, full, threshold=0.02)
     assert clearance.bounds([pair], None)[0] == -np.inf
+
+
+def extremes(hand: HandModel, full: np.ndarray, index: int) -> np.ndarray:
+    """World positions of the centre of geometry `index`'s bounding sphere and of the sphere's six points on
+    its local axes, at joint values `full` (a fresh Pinocchio placement): points fixed to the shape, as far
+    from its centre as any of it."""
+    data, geom_data = hand.model.createData(), pin.GeometryData(hand.geom)
+    pin.updateGeometryPlacements(hand.model, data, hand.geom, geom_data, hand.pin_configuration(full))
+    shape = hand.geom.geometryObjects[index].geometry
+    shape.computeLocalAABB()
+    local = shape.aabb_center + np.vstack([np.zeros(3), shape.aabb_radius * np.eye(3), -shape.aabb_radius * np.eye(3)])
+    placement = geom_data.oMg[index]
+    return local @ placement.rotation.T + placement.translation
+
+
+@pytest.mark.parametrize("name", HANDS)
+def test_motion_bounds_how_far_a_shape_moves(name: str) -> None:
+    hand = load_hand(name)
+    rng = np.random.default_rng(11)
+    clearance = Clearance(hand)
+    span = hand.upper - hand.lower
+    tight = 0.0
+    for _ in range(10):
+        q0 = rng.uniform(hand.lower, hand.upper)
+        for scale in (0.001, 0.05, 0.5):
+            q1 = np.clip(q0 + scale * span * rng.uniform(-1, 1, len(q0)), hand.lower, hand.upper)
+            before, after = hand.full_positions(q0), hand.full_positions(q1)
+            for g in range(len(hand.geom.geometryObjects)):
+                moved = float(np.linalg.norm(extremes(hand, after, g) - extremes(hand, before, g), axis=1).max())
+                bound = clearance.motion([g], before, after)
+                assert moved <= bound + 1e-12, f"{name} geometry {g}: moved {moved:.3e} m, bound {bound:.3e} m"
+                tight = max(tight, moved / bound if bound > 0 else 0.0)
+    assert tight > 0.1, f"the bound is never within 10x of the motion ({tight:.3f}): it says too little"
+    assert clearance.motion([], hand.full_positions(hand.lower), hand.full_positions(hand.upper)) == 0.0

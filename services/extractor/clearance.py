@@ -52,11 +52,23 @@ class Clearance:
                 jid = model.parents[jid]
             self._chains.append(weights)
         self._joints = len(hand.joints)
+        self._reach = np.zeros((len(objects), self._joints))  # per geometry: the weights of its chain, as a row
+        for g, weights in enumerate(self._chains):
+            for column, weight in weights.items():
+                self._reach[g, column] = weight
         self._row: dict[Pair, int] = {}
         self._weights = np.zeros((0, self._joints))  # per row: weight of each joint's change
         self._at = np.zeros((0, KEPT, self._joints))  # per row: joint values of the kept measurements
         self._distance = np.zeros((0, KEPT))  # per row: the measured distances (−inf: none)
         self._next: list[int] = []  # per row: the slot the next measurement replaces
+
+    def motion(self, geometries: list[int], before: np.ndarray, after: np.ndarray) -> float:
+        """How far (m) any point of these geometries can move between full joint values `before` and `after`,
+        on a motion where each joint goes monotonically from one value to the other (a straight joint-space
+        segment, linear mimic followers included)."""
+        if not geometries:
+            return 0.0
+        return float((self._reach[geometries] @ np.abs(after - before)).max())
 
     def _rows(self, pairs: list[Pair]) -> np.ndarray:
         missing = [p for p in pairs if p not in self._row]

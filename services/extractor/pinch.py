@@ -22,6 +22,7 @@ from itertools import combinations
 
 import numpy as np
 
+from services.extractor.clearance import Clearance
 from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, TipGeometry, Witness
 from services.extractor.selfcollision import Block, Pair, SelfCollision
 from zee.model import HandModel
@@ -30,7 +31,11 @@ PENETRATION_TARGET = 1e-3  # the search aims 1 mm into contact, so a found conta
 MAX_STEP = 0.5  # rad (or m) per descent step
 MAX_ITERATIONS = 60
 SCAN_STEPS = 20  # samples along open → pose before bisection
-BISECTIONS = 20
+# The first contact is bisected until no point of a tip can move more than this between the two poses that
+# bracket it (a bound from the joint motion, clearance.py): 0.01 mm, a fiftieth of the default contact
+# tolerance and far below any hand's encoder resolution. Finer would only move digits nothing can act on.
+CONTACT_RESOLUTION = 1e-5  # m
+MAX_BISECTIONS = 40  # a cap that the rule above never reaches on a hand (each bisection halves the bracket)
 APERTURE_SAMPLES = 21  # aperture table at 0, 5, …, 100 %
 ACTIVE_SET_ROUNDS = 4  # descents per start, each with one more blocking pair as a constraint
 PENALTY_WEIGHT = 3.0  # self-collision overlap against tip distance: large enough to be an exact penalty
@@ -58,12 +63,16 @@ class PinchFound:
 
 class PinchSearch:
     def __init__(self, hand: HandModel, tolerance: float = DEFAULT_CONTACT_TOLERANCE,
-                 self_collision: bool = True) -> None:
+                 self_collision: bool = True, resolution: float = CONTACT_RESOLUTION) -> None:
+        if not resolution > 0:
+            raise ValueError(f"contact resolution {resolution} m is not positive")
         self.hand = hand
         self.tolerance = tolerance
+        self.resolution = resolution
         self.hull = TipGeometry(hand, exact=False, tolerance=tolerance)
         self.exact = TipGeometry(hand, exact=True, tolerance=tolerance)
         self.collision = SelfCollision(self.hull) if self_collision else None
+        self.reach = self.collision.clearance if self.collision is not None else Clearance(hand)
         self.open = hand.open_q.copy()
         self.blocked: Block | None = None  # what stopped the last search that found nothing
 
@@ -215,20 +224,28 @@ class PinchSearch:
     def first_contact(
         self, pose: np.ndarray, fingers: tuple[str, ...], pairs: Sequence[Pair] = ()
     ) -> np.ndarray | None:
-        """First pose on the open → `pose` segment where every tip touches another (exact geometry), provided
-        no pair of `pairs` blocks the way there."""
-        def touching(c: float) -> bool:
-            return self.all_touch(self.open + c * (pose - self.open), fingers)
+        """First pose on the open → `pose` segment where every tip touches another (exact geometry), to within
+        `resolution` of tip motion, provided no pair of `pairs` blocks the way there."""
+        def at(c: float) -> np.ndarray:
+            return self.open + c * (pose - self.open)
+
+        tips = [g for f in fingers for g in self.hand.finger[f].geometries]
+
+        def bracket(low: float, high: float) -> float:
+            before, after = self.hand.full_positions(at(low)), self.hand.full_positions(at(high))
+            return self.reach.motion(tips, before, after)
 
         previous = 0.0
         for k in range(1, SCAN_STEPS + 1):
             c = k / SCAN_STEPS
-            if touching(c):
+            if self.all_touch(at(c), fingers):
                 low, high = previous, c
-                for _ in range(BISECTIONS):
+                for _ in range(MAX_BISECTIONS):
+                    if bracket(low, high) <= self.resolution:
+                        break
                     middle = 0.5 * (low + high)
-                    low, high = (low, middle) if touching(middle) else (middle, high)
-                contact = self.open + high * (pose - self.open)
+                    low, high = (low, middle) if self.all_touch(at(middle), fingers) else (middle, high)
+                contact = at(high)
                 return None if self.path_blocked(contact, list(pairs)) else contact
             previous = c
         return None
