@@ -70,6 +70,7 @@ class SelfCollision:
         self._contact_request = coal.CollisionRequest()
         self._contact_request.num_max_contacts = 16
         self._hull_request = coal.CollisionRequest()  # with contacts: coal 3.0.3 box–box misses some without
+        self._meshes_met: set[Pair] = set()  # mesh pairs whose exact shapes collided when last measured
         # Pinocchio joints whose motion moves each geometry (its joint and the joint's ancestors).
         self._ancestors = [set(_ancestors(hand.model.parents, g.parentJoint)) for g in objects]
         posed.set_configuration(hand.open_q)
@@ -148,8 +149,10 @@ class SelfCollision:
         tf = self.posed.transform
         # Each mesh against the other's hull first: cheaper, and apart there means apart exactly. A distance
         # rather than a collision test: no dearer, and what it finds certifies the pair for nearby poses.
+        # Skipped for a pair whose meshes collided when last measured (resting on each other): the test would
+        # only say what the exact one below says, at twice its cost.
         for mesh, hull in ((a, b), (b, a)):
-            if self.is_mesh[mesh]:
+            if self.is_mesh[mesh] and pair not in self._meshes_met:
                 self.posed.queries += 1
                 result = coal.DistanceResult()
                 coal.distance(self.exact[mesh], tf(mesh), self.shape[hull], tf(hull), self._distance_request, result)
@@ -159,7 +162,9 @@ class SelfCollision:
         result = coal.CollisionResult()
         self.posed.queries += 1
         if not coal.collide(self.exact[a], tf(a), self.exact[b], tf(b), self._contact_request, result):
+            self._meshes_met.discard(pair)
             return 0.0
+        self._meshes_met.add(pair)
         normal = np.sum([result.getContact(k).normal for k in range(result.numContacts())], axis=0)
         length = float(np.linalg.norm(normal))
         if length < 1e-12:
