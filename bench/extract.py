@@ -12,7 +12,8 @@ same way, model load and xacro expansion included, without the baseline; target:
 
 Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
 *_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine); cpus, loadavg_start and
-loadavg_end say how busy the machine was.
+loadavg_end say how busy the machine was; contact_resolution_m is the tip resolution pinch contacts are
+bisected to (services/extractor/pinch.py).
 Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
 """
 
@@ -36,6 +37,7 @@ sys.path.insert(0, str(ROOT))
 from bench._load import MachineLoad  # noqa: E402
 from schemas import MultiPinchTight, PinchLoose, PinchTight  # noqa: E402
 from services.extractor.extract import extract  # noqa: E402
+from services.extractor.pinch import CONTACT_RESOLUTION  # noqa: E402
 from zee.hands import bundled  # noqa: E402
 from zee.model import HandModel  # noqa: E402
 
@@ -211,6 +213,7 @@ def main() -> int:
         "svh_cpu_s": rows["schunk"]["zee_cpu_s"],
         "corpus_cpu_s": round(sum(rows[n]["zee_cpu_s"] for n in corpus), 4),
         "wild_max_cpu_s": max((r["zee_cpu_s"] for r in wild.values()), default=None),
+        "contact_resolution_m": CONTACT_RESOLUTION,
         **load.report(),
     }
     print(json.dumps(figures))
