@@ -54,8 +54,8 @@ class Clearance:
         self._joints = len(hand.joints)
         self._reach = np.zeros((len(objects), self._joints))  # per geometry: the weights of its chain, as a row
         for g, weights in enumerate(self._chains):
-            for column, weight in weights.items():
-                self._reach[g, column] = weight
+            for joint_column, weight in weights.items():
+                self._reach[g, joint_column] = weight
         self._row: dict[Pair, int] = {}
         self._weights = np.zeros((0, self._joints))  # per row: weight of each joint's change
         self._at = np.zeros((0, KEPT, self._joints))  # per row: joint values of the kept measurements
