@@ -363,6 +363,11 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
     sub = bus.TypedSubscriber(b, "zee/*/state", HandState, capacity=64)
     pubs = [bus.MsgPublisher(a, f"zee/h{k}/state") for k in range(3)]
     got: list[tuple[str, int]] = []
+    # A second subscriber of the same session gets each sample in the same dispatch as `sub`'s queue: once it
+    # has counted the fifteen, they are all waiting in `sub`, however slowly a loaded host delivers them.
+    arrived: list[int] = []
+    decode = bus.msgpack_decoder(HandState).decode
+    counter = b.declare_subscriber("zee/*/state", lambda s: arrived.append(decode(s.payload.to_bytes()).seq))
     try:
         assert eventually(lambda: (pubs[0].put(HandState("h0", 0, 1, ["j"], [0.0]), flush=True),
                                    sub.drain(lambda m, _s: None))[1] > 0)
@@ -371,12 +376,13 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
         for seq in range(1, 6):  # a loop that fell behind: five states of each hand waiting
             for k, pub in enumerate(pubs):
                 pub.put(HandState(f"h{k}", seq, 1, ["j"], [float(seq)]), flush=True)
-        time.sleep(0.3)
+        assert eventually(lambda: sum(seq > 0 for seq in arrived) >= 15, timeout=20), arrived  # not the probes
         decoded_before = sub.received
         assert sub.drain_latest(lambda m, _s: got.append((m.hand, m.seq))) == 15
         assert sorted(got) == [("h0", 5), ("h1", 5), ("h2", 5)]
         assert sub.received - decoded_before == 3  # the superseded twelve were never decoded
     finally:
+        counter.undeclare()
         for pub in pubs:
             pub.close()
         sub.close()

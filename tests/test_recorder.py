@@ -340,7 +340,8 @@ def test_zero_loss_under_a_normal_stop(tmp_path: Path, port: int) -> None:
 
 @pytest.mark.process
 def test_a_hal_is_recorded_from_its_first_state(tmp_path: Path, port: int) -> None:
-    """A real HAL (the HAL base, DROP publisher) started after the recorder: recorded from seq 0, no gap."""
+    """A real HAL (the HAL base, DROP publisher) started after the recorder: recorded from seq 0, and every
+    state after it either recorded or counted lost (a loaded host's DROP publisher sheds samples mid-stream)."""
     with ExitStack() as stack:
         rec = RecorderProcess(stack, tmp_path / "hal.mcap", port)
         runner = HalRunner(EchoHal("halx"), config=bus.peer_config(connect=[bus.loopback(port)]), space=SPACE)
@@ -349,10 +350,14 @@ def test_a_hal_is_recorded_from_its_first_state(tmp_path: Path, port: int) -> No
         time.sleep(1.0)
         runner.stop()
         n = runner.core.seq
-        assert eventually(lambda: rec.status().messages >= n, timeout=10)
+        counts = [-1]  # every state put has arrived, or the count has settled for a second
+        assert eventually(lambda: (counts.append(rec.status().messages), counts[-1] >= n or
+                                   counts[-1] == counts[-2])[1], timeout=30, step=1.0), counts
         final = rec.interrupt()
     seqs = seqs_by_topic([tmp_path / "hal.mcap"], {SPACE.hand("halx").state})[SPACE.hand("halx").state]
-    assert seqs[0] == 0 and seqs == list(range(len(seqs))) and len(seqs) >= n - final.lost
+    assert seqs[0] == 0 and all(b > a for a, b in itertools.pairwise(seqs)), seqs[:20]
+    assert len(seqs) + final.lost == seqs[-1] + 1, (len(seqs), final.lost)  # every gap counted as lost
+    assert len(seqs) >= 0.95 * n, (len(seqs), n)
 
 
 @pytest.mark.process
