@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import itertools
 import math
 import os
@@ -227,12 +228,18 @@ def hal() -> FollowerHal:
 
 @pytest.fixture
 def runner(hal: FollowerHal, port: int, client: Client) -> Iterator[HalRunner]:
+    # The HAL loop runs in this test process, whose heap holds hundreds of tests' models and catalogs by the
+    # end of a suite: one full garbage collection of it paused the loop for 225 ms (a clean-clone run, quiet
+    # machine). A HAL process of its own has no such heap; frozen, the old objects are not scanned again.
+    gc.collect()
+    gc.freeze()
     r = run_hal(hal, port)
     try:
         assert eventually(lambda: len(client.states) > 10), "no state arrived"
         yield r
     finally:
         r.stop()
+        gc.unfreeze()
 
 
 @pytest.mark.process
