@@ -557,3 +557,28 @@ def test_sigterm_stops_cleanly_and_withdraws_presence(listener: zenoh.Session, p
         finally:
             child.kill()
             child.wait(5)
+
+
+@pytest.mark.process
+def test_decoded_replies_give_the_messages_that_decode_with_their_replier(
+    pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    a, b = pair
+    state = HandState("h", 7, 1, ["j"], [0.5])
+
+    def answer(query: zenoh.Query) -> None:
+        query.reply("zee/h/garbage", b"\xc1 not msgpack", encoding=bus.MSGPACK)
+        query.reply_err(b"refused")
+        query.reply("zee/h/state", bus.encode_payload(state)[0], encoding=bus.MSGPACK)
+
+    queryable = a.declare_queryable("zee/h/*", answer)  # one key per reply: Zenoh keeps one reply per key
+    garbage: list[tuple[str, str]] = []
+    try:
+        assert eventually(lambda: list(b.get("zee/h/*", timeout=1.0)) != [])
+        got = list(bus.decoded_replies(b, "zee/h/*", HandState, 2.0,
+                                       on_garbage=lambda sample, why: garbage.append((str(sample.key_expr), why))))
+    finally:
+        queryable.undeclare()
+    assert [(message, str(sample.key_expr), replier) for message, sample, replier in got] == [
+        (state, "zee/h/state", str(a.info.zid()))]
+    assert [key for key, _why in garbage] == ["zee/h/garbage"]

@@ -541,6 +541,26 @@ def call(
     raise RpcError(ErrorCode.UNAVAILABLE, f"nothing serves {key}")
 
 
+def decoded_replies(session: zenoh.Session, key: str, msg_type: type[T], timeout: float, *,
+                    on_garbage: Callable[[zenoh.Sample, str], None] | None = None,
+                    encoding: zenoh.Encoding | None = None) -> Iterator[tuple[T, zenoh.Sample, str | None]]:
+    """Each reply to a get on ``key`` that decodes as ``msg_type``: the message, its sample and the id of the
+    session that replied (None if Zenoh does not say). Error replies are skipped; so are replies that do not
+    decode, told to ``on_garbage`` (sample, why). ``encoding`` asks the queryables for that format."""
+    options: dict[str, Any] = {} if encoding is None else {"encoding": encoding}
+    for reply in session.get(key, timeout=timeout, **options):
+        sample = reply.ok
+        if sample is None:
+            continue
+        try:
+            message = decode_payload(sample.payload.to_bytes(), msg_type, sample.encoding)
+        except (msgspec.DecodeError, msgspec.ValidationError) as e:
+            if on_garbage is not None:
+                on_garbage(sample, str(e))
+            continue
+        yield message, sample, None if reply.replier_id is None else str(reply.replier_id.zid)
+
+
 # =========================================================================== streams
 
 

@@ -73,12 +73,9 @@ class HandClient:
 
     def _fetch(self, goal_id: str) -> GoalResult | None:
         """Ask the commander for a result the stream did not bring (a sample lost on a busy host)."""
-        for reply in self.session.get(self.keys.goal_result(goal_id), timeout=1.0):
-            if reply.ok is not None:
-                try:
-                    return bus.decode_payload(reply.ok.payload.to_bytes(), GoalResult, reply.ok.encoding)
-                except (msgspec.DecodeError, msgspec.ValidationError):
-                    return None
+        for result, _sample, _replier in bus.decoded_replies(self.session, self.keys.goal_result(goal_id),
+                                                             GoalResult, 1.0):
+            return result
         return None
 
     def grasp(self, goal: GraspGoal, timeout: float = 60.0,

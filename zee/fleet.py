@@ -79,14 +79,6 @@ class _CatalogSize(msgspec.Struct):
     actions: list[msgspec.Raw]
 
 
-def _decode(data: bytes, type_: type[T], encoding: zenoh.Encoding | None) -> T:
-    if bus.wire_format(encoding, data) == "json":
-        result: T = msgspec.json.decode(data, type=type_)
-    else:
-        result = msgspec.msgpack.decode(data, type=type_)
-    return result
-
-
 class _StateMeter:
     """Counts states per hand and keeps the first/last receive time and the newest stamp."""
 
@@ -105,7 +97,7 @@ class _StateMeter:
         if parts is None:
             return
         try:
-            stamp = _decode(sample.payload.to_bytes(), _Stamped, sample.encoding).stamp_ns
+            stamp = bus.decode_payload(sample.payload.to_bytes(), _Stamped, sample.encoding).stamp_ns
         except (msgspec.DecodeError, msgspec.ValidationError):
             return  # garbage is the recorder's business, not a state
         hand = parts[0]
@@ -188,16 +180,11 @@ def alive_services(
 
 def _catalog_sizes(session: zenoh.Session, space: bus.KeySpace, timeout: float) -> dict[str, int]:
     sizes: dict[str, int] = {}
-    for reply in session.get(space.all_hands(CATALOG), encoding=bus.MSGPACK, timeout=timeout):
-        if reply.ok is None:
-            continue
-        parts = space.split(str(reply.ok.key_expr))
-        if parts is None or parts[1] != CATALOG:
-            continue
-        try:
-            sizes[parts[0]] = len(_decode(reply.ok.payload.to_bytes(), _CatalogSize, reply.ok.encoding).actions)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            continue
+    for catalog, sample, _replier in bus.decoded_replies(session, space.all_hands(CATALOG), _CatalogSize, timeout,
+                                                         encoding=bus.MSGPACK):
+        parts = space.split(str(sample.key_expr))
+        if parts is not None and parts[1] == CATALOG:
+            sizes[parts[0]] = len(catalog.actions)
     return sizes
 
 

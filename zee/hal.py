@@ -73,19 +73,15 @@ def query_hal_infos(session: zenoh.Session, key: str, timeout: float) -> dict[st
     """hand -> HalInfo of every HAL answering on ``key`` (one hand's ``hal/info``, or a pattern over
     hands). Unreadable replies are logged and skipped."""
     infos: dict[str, HalInfo] = {}
-    for reply in session.get(key, encoding=bus.MSGPACK, timeout=timeout):
-        if reply.ok is None:
-            continue
-        try:
-            info = bus.decode_payload(reply.ok.payload.to_bytes(), HalInfo, reply.ok.encoding)
-        except (msgspec.DecodeError, msgspec.ValidationError) as e:
-            log.warning("unreadable HAL info on %s: %s", reply.ok.key_expr, e)
-            continue
-        replier = reply.replier_id
-        if info.session and replier is not None and str(replier.zid) != info.session:
+    def unreadable(sample: zenoh.Sample, why: str) -> None:
+        log.warning("unreadable HAL info on %s: %s", sample.key_expr, why)
+
+    for info, sample, replier in bus.decoded_replies(session, key, HalInfo, timeout, encoding=bus.MSGPACK,
+                                                     on_garbage=unreadable):
+        if info.session and replier is not None and replier != info.session:
             # Another session answering for this HAL: it would bind the commander to a stranger.
-            log.warning("HAL info on %s names session %s but came from %s: ignored", reply.ok.key_expr,
-                        info.session, replier.zid)
+            log.warning("HAL info on %s names session %s but came from %s: ignored", sample.key_expr,
+                        info.session, replier)
             continue
         infos[info.hand] = info
     return infos

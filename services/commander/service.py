@@ -25,7 +25,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgspec
 import zenoh
 
 from schemas import ActionCatalog, HandInfo
@@ -230,20 +229,17 @@ class CommanderService:
                     return
                 log.info("%s: no latched %s yet: asking the extractor", hand, " nor ".join(k for k, _ in missing))
                 for key, kind in missing:
-                    for reply in self.session.get(key, timeout=1.0):
-                        if reply.ok is None:
-                            continue
-                        try:
-                            message = bus.decode_payload(reply.ok.payload.to_bytes(), kind, reply.ok.encoding)
-                        except (msgspec.DecodeError, msgspec.ValidationError) as e:
-                            log.warning("garbage in reply on %s: %s", key, e)
-                            continue
-                        replier = None if reply.replier_id is None else str(reply.replier_id.zid)
+                    for message, _sample, replier in bus.decoded_replies(self.session, key, kind, 1.0,
+                                                                         on_garbage=self._garbage_reply):
                         self._on_description(hand, message, replier)
                 wait = min(2 * wait, 10.0)
         finally:
             with self._slots_lock:
                 self._describing.discard(hand)
+
+    @staticmethod
+    def _garbage_reply(sample: zenoh.Sample, why: str) -> None:
+        log.warning("garbage in reply on %s: %s", sample.key_expr, why)
 
     def _adopt(self, slot: HandSlot, message: HandInfo | ActionCatalog) -> None:
         """Take a model or catalog from the bound extractor (``slot.lock`` held)."""
