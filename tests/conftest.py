@@ -138,6 +138,16 @@ def zee_config_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
 
 
 @pytest.fixture(scope="session", autouse=True)
+def compiled_once(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The processes a test starts compile zee's modules once for the whole run, into a cache of the run
+    (never beside the sources): with PYTHONDONTWRITEBYTECODE set, as in this project's Dockerfile, every one of
+    the run's `python -m ...` processes compiled every module it imports again (0.05-0.2 s of CPU each)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.delenv("PYTHONDONTWRITEBYTECODE", raising=False)
+        yield from _session_env(tmp_path_factory, "pycache", "PYTHONPYCACHEPREFIX")
+
+
+@pytest.fixture(scope="session", autouse=True)
 def interruptible_children() -> None:
     """Children of this test run get SIGINT's default action, however the run was started: a shell starts a
     background job (`.ci/run &`) with SIGINT ignored, every child would inherit that, and the Ctrl-C tests would

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import msgspec
 import numpy as np
 import pytest
 import zenoh
 from conftest import catalog as cached_catalog
+from conftest import seeded_catalogs, wait_streamed
 from statewatch import StateWatch, positions
 
 from schemas import ActionCatalog, MultiPinchTight, PinchTight
@@ -27,6 +29,8 @@ HAND = "ff"  # five_finger under another id: hand ids are the commander's, not t
 GRIPPER = "grip"  # parallel_gripper with a virtual sphere between the jaws, its HAL at GRIPPER_HZ
 GRIPPER_HZ = 250.0
 NO_HAL = "lonely"  # served by the extractor, no HAL
+# More five_finger hands, with HALs only while a test runs goals on several hands at once (each its own goals).
+SPARE = ("ff2", "ff3")
 FIVE = bundled()["five_finger"]
 PARALLEL = bundled()["parallel_gripper"]
 SPHERE = "sphere,0.02,0,0,0.1"  # between the gripper's pads, which close around z ≈ 0.1 m
@@ -37,9 +41,13 @@ def source(hand: str, files: tuple) -> str:
 
 
 @pytest.fixture(scope="module")
-def stack() -> Iterator[Stack]:
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    hands = {HAND: "bundled:five_finger", GRIPPER: "bundled:parallel_gripper", NO_HAL: "bundled:parallel_gripper",
+             **{h: "bundled:five_finger" for h in SPARE}}
+    catalogs = seeded_catalogs(tmp_path_factory.mktemp("catalogs"), hands)  # the extractor extracts none again
     with Stack(bus.free_port()) as s:
-        s.extractor(source(HAND, FIVE), source(GRIPPER, PARALLEL), source(NO_HAL, PARALLEL))
+        s.extractor(*(source(h, FIVE if name.endswith("five_finger") else PARALLEL) for h, name in hands.items()),
+                    catalogs=catalogs)
         s.commander()
         s.hal_dummy(source(HAND, FIVE), name="hal_ff")
         s.hal_dummy(source(GRIPPER, PARALLEL), obstacle=SPHERE, rate=GRIPPER_HZ, name="hal_grip")
@@ -70,20 +78,50 @@ def expected(five: HandModel, action, closure: float) -> dict[str, float]:
     return {j: five.joint[j].open + closure / 100 * (v - five.joint[j].open) for j, v in action.targets.items()}
 
 
+def primitive_failures(client: HandClient, five: HandModel, actions: list) -> list[str]:
+    """Each action to 100 % and 40 % of its pose, then open: what did not end at closure × pose."""
+    failures = []
+    for action in actions:
+        for closure in (100.0, 40.0):
+            what = f"{client.hand} {action.name} {action.elements} {closure:.0f} %"
+            result = client.grasp(GraspGoal(action.name, action.elements, closure=closure), timeout=20)
+            if result is None:
+                failures.append(f"{what}: no result")
+            elif isinstance(action, MultiPinchTight) and closure == 100.0:
+                # The first tips to meet are pressed together while the last close in: fingers on fingers.
+                if result.status not in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT):
+                    failures.append(f"{what}: {result}")
+            elif result.status != GoalStatus.SUCCEEDED:
+                failures.append(f"{what}: {result}")
+            else:
+                failures += [f"{what}: {joint} at {result.positions[joint]:.4f}, not {value:.4f}"
+                             for joint, value in expected(five, action, closure).items()
+                             if result.positions[joint] != pytest.approx(value, abs=0.02)]
+        client.grasp(GraspGoal(action.name, action.elements, closure=0.0), timeout=20)
+    return failures
+
+
 def test_every_primitive_reaches_closure_times_pose(stack: Stack, client: HandClient, five: HandModel,
                                                     catalog) -> None:
-    for action in catalog.actions:
-        for closure in (100.0, 40.0):
-            result = client.grasp(GraspGoal(action.name, action.elements, closure=closure), timeout=20)
-            assert result is not None, f"{action.name} {action.elements}: no result"
-            if isinstance(action, MultiPinchTight) and closure == 100.0:
-                # The first tips to meet are pressed together while the last close in: fingers on fingers.
-                assert result.status in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT), result
-                continue
-            assert result.status == GoalStatus.SUCCEEDED, f"{action.name} {action.elements} {closure}: {result}"
-            for joint, value in expected(five, action, closure).items():
-                assert result.positions[joint] == pytest.approx(value, abs=0.02), (action.name, joint)
-        client.grasp(GraspGoal(action.name, action.elements, closure=0.0), timeout=20)
+    """The catalog's actions dealt among three five_finger hands that run their goals at once (a goal on one
+    hand leaves the others alone): every action is judged on the hand that ran it."""
+    assert stack.session is not None
+    for hand in SPARE:
+        stack.hal_dummy(source(hand, FIVE), name=f"hal_{hand}")
+    try:
+        for hand in SPARE:
+            stack.wait_ready(hand, 60)
+            wait_streamed(stack.session, hand)
+        with HandClient(stack.session, SPARE[0]) as second, HandClient(stack.session, SPARE[1]) as third:
+            clients = [client, second, third]
+            with ThreadPoolExecutor(len(clients)) as pool:
+                dealt = [catalog.actions[k::len(clients)] for k in range(len(clients))]
+                failures = [f for part in pool.map(primitive_failures, clients, [five] * len(clients), dealt)
+                            for f in part]
+    finally:
+        for hand in SPARE:
+            stack.stop(f"hal_{hand}")
+    assert not failures, failures
 
 
 def test_pinch_by_aperture_ends_at_the_requested_tip_distance(stack: Stack, client: HandClient, five: HandModel,
