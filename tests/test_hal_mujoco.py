@@ -7,12 +7,13 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import corpus_files, wait_streamed
+from conftest import corpus_files, seeded_catalogs, wait_streamed
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from schemas.sim import Scene
@@ -29,6 +30,10 @@ from zee.stack import Stack
 pytestmark = pytest.mark.timeout(600)
 
 FREE_AIR = {"ff": "five_finger", "tf": "three_finger", "pg": "parallel_gripper"}
+# A second MuJoCo HAL of the same hand for the hands with many actions: the free-air test deals the actions
+# between the two, which run their goals at once (each goal judged on the hand that ran it).
+TWINS = {"ff": "ff2", "tf": "tf2"}
+HANDS = {**FREE_AIR, **{twin: FREE_AIR[hand] for hand, twin in TWINS.items()}}
 DUMMY = "ffd"  # five_finger on hal_dummy, for the same sequence on both simulators
 
 
@@ -122,11 +127,14 @@ def test_bad_scene_starts_nothing(tmp_path: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def stack() -> Iterator[Stack]:
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     """Extractor and commander for every hand; each test starts the HALs it needs (a loaded 2-core machine
-    starves idle 500 Hz HALs past their Zenoh lease)."""
+    starves idle 500 Hz HALs past their Zenoh lease). The extractor reads this run's catalogs: extracting
+    the six hands one after the other kept the first tests waiting for it."""
+    hands = {**HANDS, DUMMY: "five_finger"}
+    catalogs = seeded_catalogs(tmp_path_factory.mktemp("catalogs"), {h: f"bundled:{n}" for h, n in hands.items()})
     with Stack(bus.free_port()) as s:
-        s.extractor(*[source(h, n) for h, n in FREE_AIR.items()], source(DUMMY, "five_finger"))
+        s.extractor(*[source(h, n) for h, n in hands.items()], catalogs=catalogs)
         s.commander()
         yield s
 
@@ -137,7 +145,7 @@ def hals(stack: Stack, *hands: str) -> Iterator[None]:
         if hand == DUMMY:
             stack.hal_dummy(source(hand, "five_finger"), name=f"hal_{hand}")
         else:
-            stack.hal_mujoco(source(hand, FREE_AIR[hand]), name=f"hal_{hand}")
+            stack.hal_mujoco(source(hand, HANDS[hand]), name=f"hal_{hand}")
     try:
         assert stack.session is not None
         for hand in hands:
@@ -160,29 +168,21 @@ def within_tolerance(model: HandModel, error: dict[str, float]) -> bool:
 CONTACT_KINDS = ("pinch_tight", "multi_pinch_tight", "single_joint_multiple_tips")
 
 
-@pytest.mark.process
-@pytest.mark.parametrize("hand", sorted(FREE_AIR))
-def test_every_primitive_reaches_its_pose_in_free_air(stack: Stack, hand: str) -> None:
-    """Each primitive to 100 % and back to 0 %: succeeded with every joint within the commander's tolerance
-    of closure × pose. A pose that presses tips into each other (a multi-pinch, a gripper closed past the
-    pads' first touch) is stopped by the contact: holding_object then, with those tips measured touching."""
-    assert stack.session is not None
-    model = HandModel(*bundled()[FREE_AIR[hand]])
+def free_air_failures(client: HandClient, model: HandModel, actions: list) -> list[str]:
+    """Each action to 100 % and back to 0 % on ``client``'s hand: what did not end as it should."""
     tips: dict[str, float] = {}
 
     def on_state(state: HandState, _sample: object) -> None:
         tips.clear()
         tips.update(state.contact_force)
 
-    with hals(stack, hand), HandClient(stack.session, hand) as client:
-        sub = bus.TypedSubscriber(stack.session, bus.KeySpace().hand(hand).state, HandState, on_state)
-        actions = client.actions().actions
-        assert actions
-        failures = []
+    sub = bus.TypedSubscriber(client.session, client.keys.state, HandState, on_state)
+    failures = []
+    try:
         for action in actions:
             for closure in (100.0, 0.0):
                 result = client.grasp(GraspGoal(action.name, action.elements, closure=closure), timeout=30)
-                what = f"{action.name} {action.elements} {closure:.0f} %"
+                what = f"{client.hand}: {action.name} {action.elements} {closure:.0f} %"
                 touching = sorted(f for f, force in tips.items() if force > 0.01)
                 if result is None:
                     failures.append(f"{what}: no result")
@@ -192,8 +192,30 @@ def test_every_primitive_reaches_its_pose_in_free_air(stack: Stack, hand: str) -
                 elif not (result.status == GoalStatus.HOLDING_OBJECT and closure == 100.0
                           and action.kind in CONTACT_KINDS and len(touching) >= 2):
                     failures.append(f"{what}: {result.status} {result.reason} (tips touching: {touching})")
+    finally:
         sub.close()
-        assert not failures, failures
+    return failures
+
+
+@pytest.mark.process
+@pytest.mark.parametrize("hand", sorted(FREE_AIR))
+def test_every_primitive_reaches_its_pose_in_free_air(stack: Stack, hand: str) -> None:
+    """Each primitive to 100 % and back to 0 %: succeeded with every joint within the commander's tolerance
+    of closure × pose. A pose that presses tips into each other (a multi-pinch, a gripper closed past the
+    pads' first touch) is stopped by the contact: holding_object then, with those tips measured touching.
+    The actions are dealt between the hand and its twin (TWINS), which run at once."""
+    assert stack.session is not None
+    model = HandModel(*bundled()[FREE_AIR[hand]])
+    hands = [hand, *([TWINS[hand]] if hand in TWINS else [])]
+    with hals(stack, *hands), ExitStack() as exit_stack:
+        clients = [exit_stack.enter_context(HandClient(stack.session, h)) for h in hands]
+        actions = clients[0].actions().actions
+        assert actions
+        with ThreadPoolExecutor(len(clients)) as pool:
+            dealt = [actions[k::len(clients)] for k in range(len(clients))]
+            failures = [f for part in pool.map(free_air_failures, clients, [model] * len(clients), dealt)
+                        for f in part]
+    assert not failures, failures
 
 
 # Every finger's trig, the spread, a pinch by aperture and a loose pinch, each undone. Not the flexes of fingers
@@ -213,12 +235,14 @@ SEQUENCE = [
 @pytest.mark.process
 def test_same_sequence_gives_same_results_on_dummy_and_mujoco(stack: Stack) -> None:
     assert stack.session is not None
-    statuses: dict[str, list[str]] = {}
-    for hand in ("ff", DUMMY):
-        with hals(stack, hand), HandClient(stack.session, hand) as client:
-            goals = SEQUENCE
-            results = [client.grasp(goal, timeout=30) for goal in goals]
-            statuses[hand] = [r.status.value if r else "none" for r in results]
+    session = stack.session
+
+    def run(hand: str) -> list[str]:
+        with HandClient(session, hand) as client:
+            return [r.status.value if r else "none" for r in (client.grasp(goal, timeout=30) for goal in SEQUENCE)]
+
+    with hals(stack, "ff", DUMMY), ThreadPoolExecutor(2) as pool:  # the two hands at once, each its own goals
+        statuses = dict(zip(("ff", DUMMY), pool.map(run, ("ff", DUMMY)), strict=True))
     assert statuses["ff"] == statuses[DUMMY]
     assert len(statuses["ff"]) == len(SEQUENCE) and "none" not in statuses["ff"]
 
