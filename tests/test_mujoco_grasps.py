@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import TypeVar
 
@@ -43,13 +44,14 @@ def source(hand: str, files: tuple[Path, Path]) -> str:
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     catalogs = seeded_catalogs(tmp_path_factory.mktemp("catalogs"),
-                               {"ffa": "bundled:five_finger", "ffb": "bundled:five_finger", "heri": "heri_II"})
+                               {"ffa": "bundled:five_finger", "ffb": "bundled:five_finger", "heri": "heri_II",
+                                "heri2": "heri_II"})
     for hand in ("ffa", "ffb"):
         (catalogs / f"{hand}.actions.yaml").write_text(yaml.safe_dump({"actions": [POWER]}))
     hands = [source("ffa", FIVE), source("ffb", FIVE), source("grip", GRIPPER)]
     heri = corpus_files("heri_II")
     with Stack(bus.free_port()) as s:
-        s.extractor(*hands, source("heri", heri), catalogs=catalogs)
+        s.extractor(*hands, source("heri", heri), source("heri2", heri), catalogs=catalogs)
         s.commander()
         yield s
 
@@ -57,15 +59,25 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
 @contextmanager
 def hal(stack: Stack, hand: str, files: tuple[Path, Path], scene: str | None = None) -> Iterator[HandClient]:
     """One MuJoCo HAL for the test (a loaded 2-core machine starves idle 500 Hz HALs)."""
+    with hals(stack, {hand: files}, scene) as (client,):
+        yield client
+
+
+@contextmanager
+def hals(stack: Stack, hands: dict[str, tuple[Path, Path]], scene: str | None = None) -> Iterator[list[HandClient]]:
+    """A MuJoCo HAL for each hand, all started at once; a client of each once every one is streamed."""
     assert stack.session is not None
-    stack.hal_mujoco(source(hand, files), scene=scene, name=f"hal_{hand}")
+    for hand, files in hands.items():
+        stack.hal_mujoco(source(hand, files), scene=scene, name=f"hal_{hand}")
     try:
-        stack.wait_ready(hand, 90)
-        wait_streamed(stack.session, hand)
-        with HandClient(stack.session, hand) as client:
-            yield client
+        with ExitStack() as clients:
+            for hand in hands:
+                stack.wait_ready(hand, 90)
+                wait_streamed(stack.session, hand)
+            yield [clients.enter_context(HandClient(stack.session, hand)) for hand in hands]
     finally:
-        stack.stop(f"hal_{hand}")
+        for hand in hands:
+            stack.stop(f"hal_{hand}")
 
 
 def sim_call(stack: Stack, hand: str, name: str, request: object, reply: type[T]) -> T:
@@ -159,13 +171,26 @@ def test_gripper_pinch_by_aperture_stops_at_the_box_and_holds_it(stack: Stack) -
 
 
 def test_heri_every_trig_succeeds_with_fitted_couplings(stack: Stack) -> None:
+    """The Trigs dealt between two HERI II hands (``heri``, ``heri2``), which run their goals at once: each is
+    judged on the hand that ran it."""
     heri = corpus_files("heri_II")
-    with hal(stack, "heri", heri) as client:
-        errors = status(stack, "heri").coupling_error_max
-        assert errors and max(errors.values()) <= COUPLING_ERROR_BOUND
-        trigs = [a for a in client.actions().actions if a.kind == "trig"]
-        assert len(trigs) == 4
+
+    def trig_failures(client: HandClient, trigs: list) -> list[str]:
+        failures = []
         for action in trigs:
             for closure in (100.0, 0.0):
                 result = client.grasp(GraspGoal("trig", action.elements, closure=closure), timeout=30)
-                assert result is not None and result.status == GoalStatus.SUCCEEDED, (action.elements, result)
+                if result is None or result.status != GoalStatus.SUCCEEDED:
+                    failures.append(f"{client.hand} {action.elements} {closure:.0f} %: {result}")
+        return failures
+
+    with hals(stack, {"heri": heri, "heri2": heri}) as (first, second):
+        for hand in ("heri", "heri2"):
+            errors = status(stack, hand).coupling_error_max
+            assert errors and max(errors.values()) <= COUPLING_ERROR_BOUND
+        trigs = [a for a in first.actions().actions if a.kind == "trig"]
+        assert len(trigs) == 4
+        with ThreadPoolExecutor(2) as pool:
+            failures = [f for part in pool.map(trig_failures, (first, second), (trigs[0::2], trigs[1::2]))
+                        for f in part]
+    assert not failures, failures
