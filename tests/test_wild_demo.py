@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -32,10 +34,27 @@ def demo(name: str, tmp_path: Path, *extra: str) -> subprocess.CompletedProcess[
 
 
 # The Robotiq one also takes a xacro argument, which the demo passes on to every service it starts.
-@pytest.mark.parametrize("name, extra", [("shadow", []), ("robotiq_2f85", ["--xacro-arg", "com_port:=/dev/null"]),
-                                         ("allegro", [])])
-def test_demo_runs_every_goal(name: str, extra: list[str], tmp_path: Path) -> None:
-    run = demo(name, tmp_path, "--no-record", *extra)
+DEMOS = {"allegro": [], "shadow": [], "robotiq_2f85": ["--xacro-arg", "com_port:=/dev/null"]}  # the longest first
+
+
+@pytest.fixture(scope="module")
+def demos(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Future]]:
+    """The demos the selected tests check, two at a time from the first of them on (each demo is its own stack
+    on its own port, its goals paced by the hand's velocity limits, not by the CPU): each test waits for its
+    own. The Allegro's alone takes ~50 s (no velocity limits in its URDF: 1 rad/s for every joint)."""
+    wanted = [name for name in DEMOS if any(getattr(item, "callspec", None) is not None and item.module is
+                                            request.module and item.callspec.params.get("name") == name
+                                            for item in request.session.items)]
+    for name in wanted:
+        wild_extraction(name)  # here, not in two threads at once (a session's cache, shared by other tests)
+    with ThreadPoolExecutor(2) as pool:
+        yield {name: pool.submit(demo, name, tmp_path_factory.mktemp(name), "--no-record", *DEMOS[name])
+               for name in wanted}
+
+
+@pytest.mark.parametrize("name", sorted(DEMOS))
+def test_demo_runs_every_goal(name: str, demos: dict[str, Future]) -> None:
+    run = demos[name].result()
     assert run.returncode == 0, run.stdout + run.stderr[-4000:]
     assert f"zee demo on {HANDS[name]}" in run.stdout
     assert "succeeded" in run.stdout
