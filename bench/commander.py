@@ -36,10 +36,10 @@ from bench._load import MachineLoad  # noqa: E402
 from schemas import ActionCatalog, HandInfo  # noqa: E402
 from schemas.messages import GraspGoal, HandState, JointSetpoint  # noqa: E402
 from services.commander.core import HandController, Stepper  # noqa: E402
-from services.extractor.extract import extract  # noqa: E402
 from zee.bus import MSGPACK_ENCODER, msgpack_decoder  # noqa: E402
+from zee.extraction.extract import extract  # noqa: E402
 from zee.hands import bundled  # noqa: E402
-from zee.model import HandModel  # noqa: E402
+from zee.model.hand import HandModel  # noqa: E402
 
 MODELS = ("parallel_gripper", "five_finger")  # 1 and 13 actuated joints
 PERIOD_S = 0.002  # 500 Hz

@@ -39,8 +39,8 @@ sys.path.insert(0, str(ROOT))
 from bench._load import MachineLoad  # noqa: E402
 from schemas.catalog import InnerAction  # noqa: E402
 from schemas.custom import ComposedDefinition, Defined, DefinitionRequest  # noqa: E402
-from services.extractor.definitions import definitions_path, read_definitions  # noqa: E402
 from zee import bus  # noqa: E402
+from zee.catalog.definitions import definitions_path, read_definitions  # noqa: E402
 from zee.hands import bundled  # noqa: E402
 from zee.stack import Stack  # noqa: E402
 

@@ -36,10 +36,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench._load import MachineLoad  # noqa: E402
 from schemas import MultiPinchTight, PinchLoose, PinchTight  # noqa: E402
-from services.extractor.extract import extract  # noqa: E402
-from services.extractor.pinch import CONTACT_RESOLUTION  # noqa: E402
+from zee.extraction.extract import extract  # noqa: E402
+from zee.extraction.pinch import CONTACT_RESOLUTION  # noqa: E402
 from zee.hands import bundled  # noqa: E402
-from zee.model import HandModel  # noqa: E402
+from zee.model.hand import HandModel  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 from wildhands import FILES as WILD_HANDS  # noqa: E402  (the wild hands as issue #12 names them: one table)

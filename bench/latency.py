@@ -58,7 +58,7 @@ def hal_process() -> None:
     """The dummy HAL, and in the same process plain subscribers stamping arrivals."""
     from services.hal_dummy.service import DummyHal
     from zee.hal import HalRunner
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
     first: dict[str, int] = {}
     floor: dict[int, int] = {}

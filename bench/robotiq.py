@@ -47,7 +47,7 @@ from services.hal_robotiq.registers import COMMAND_ADDRESS, REGISTERS, SLAVE_ID,
 from services.hal_robotiq.service import RATE_HZ  # noqa: E402
 from zee import bus  # noqa: E402
 from zee.hal import HalRunner  # noqa: E402
-from zee.model import HandModel  # noqa: E402
+from zee.model.hand import HandModel  # noqa: E402
 
 HARD_LIMIT_S = 150.0
 ROUNDS = 3

@@ -35,11 +35,11 @@ sys.path.insert(0, str(ROOT))
 
 from schemas.sim import Pose, Scene, SceneObject, Shape, Table  # noqa: E402
 from services.hal_mujoco.service import MujocoHal  # noqa: E402
-from services.hal_mujoco.sim import SimHand  # noqa: E402
 from zee import bus  # noqa: E402
 from zee.hal import Hal, HalRunner, JointLimit, Reference, Sensed  # noqa: E402
 from zee.hands import bundled  # noqa: E402
-from zee.model import HandModel  # noqa: E402
+from zee.model.hand import HandModel  # noqa: E402
+from zee.physics.sim import SimHand  # noqa: E402
 
 CORPUS = Path(os.environ.get("ZEE_HANDS", ROOT.parent / "shared" / "hands"))
 RATE_HZ = 500.0

@@ -18,11 +18,11 @@ import zenoh
 from _pytest.mark import ParameterSet
 
 from schemas import ActionCatalog
-from services.extractor.extract import Extraction, extract
 from zee import bus, credentials
-from zee.catalog_io import write_catalog
+from zee.catalog.files import write_catalog
+from zee.extraction.extract import Extraction, extract
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 ROOT = Path(__file__).resolve().parents[1]

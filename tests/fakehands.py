@@ -47,9 +47,9 @@ def main(argv: list[str] | None = None) -> int:
             declared.append(session.declare_queryable(hal_info_key(keys), info_handler(hand), complete=True))
             declared.append(bus.declare_alive(session, keys.alive("hal")))
         if args.described:
-            from services.extractor.extract import extract
+            from zee.extraction.extract import extract
             from zee.hands import bundled
-            from zee.model import HandModel
+            from zee.model.hand import HandModel
 
             model = HandModel(*bundled()["five_finger"])
             catalog = extract(model, "x").catalog

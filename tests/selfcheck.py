@@ -16,7 +16,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 PATH_SAMPLES = 21  # points along open → target, both ends included
 

@@ -36,7 +36,7 @@ from zee import access, bus, credentials, fleet
 from zee.client import HandClient
 from zee.hal import HalRunner, Reference
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 from zee.router import RouterProcess, client_env
 from zee.stack import Stack
 

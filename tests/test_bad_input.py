@@ -10,7 +10,7 @@ import pytest
 from handtext import SRDF, URDF, write_hand
 
 from zee import errors
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 MESH = '<mesh filename="meshes/missing_tip.stl"/>'
 CASES: dict[str, tuple[str, str, type[errors.ZeeError], str]] = {

@@ -13,8 +13,8 @@ import pinocchio as pin
 import pytest
 from conftest import load_hand
 
-from services.extractor.clearance import Clearance
-from zee.model import HandModel
+from zee.extraction.clearance import Clearance
+from zee.model.hand import HandModel
 
 # Primitives on revolute joints, prismatic jaws, a linear mimic, meshes.
 HANDS = ["bundled:five_finger", "bundled:parallel_gripper", "two_finger_mimic", "robotiq_2f_140"]

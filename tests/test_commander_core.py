@@ -24,10 +24,10 @@ from services.commander.core import (
     Tick,
     closure_for_aperture,
 )
-from services.extractor.extract import extract
 from zee.bus import RpcError
+from zee.extraction.extract import extract
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 
 @cache

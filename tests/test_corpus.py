@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from conftest import CORPUS_HANDS, corpus_files, extraction, load_hand, tiered
 
-from zee.catalog_io import read_catalog, write_catalog
+from zee.catalog.files import read_catalog, write_catalog
 from zee.errors import XmlSyntaxError
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 
 @pytest.mark.parametrize("name", tiered(CORPUS_HANDS))

@@ -29,20 +29,21 @@ from schemas.custom import (
     TimedDefinition,
 )
 from schemas.messages import MSGPACK_ENCODER, ErrorReply, GoalResult, GoalStatus, GraspGoal
-from services.extractor.custom import (
+from services.extractor.service import ExtractorService
+from zee import bus
+from zee.bus import RpcError
+from zee.catalog.actions import Resolver
+from zee.catalog.definitions import DefinitionStore
+from zee.catalog.files import write_catalog
+from zee.catalog.source import HandSource
+from zee.client import HandClient
+from zee.extraction.custom import (
     EncodedCatalog,
     HandActions,
     definitions_path,
     read_definitions,
     write_definitions,
 )
-from services.extractor.definitions import DefinitionStore
-from services.extractor.service import ExtractorService, HandSource
-from zee import bus
-from zee.actions import Resolver
-from zee.bus import RpcError
-from zee.catalog_io import write_catalog
-from zee.client import HandClient
 from zee.hands import bundled
 from zee.stack import Stack
 
@@ -274,9 +275,9 @@ import sys
 from pathlib import Path
 import msgspec
 from schemas.custom import GenericDefinition
-from services.extractor.custom import HandActions
-from zee.catalog_io import read_catalog
-from zee.model import HandModel
+from zee.extraction.custom import HandActions
+from zee.catalog.files import read_catalog
+from zee.model.hand import HandModel
 from zee.hands import bundled
 
 info = HandModel(*bundled()["five_finger"]).info("five_finger")
@@ -331,11 +332,11 @@ FULL_DISK = """
 import resource, signal, sys
 from pathlib import Path
 from schemas.custom import GenericDefinition
-from services.extractor.custom import HandActions
-from zee.catalog_io import read_catalog
+from zee.extraction.custom import HandActions
+from zee.catalog.files import read_catalog
 from zee.errors import RpcError
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 info = HandModel(*bundled()["five_finger"]).info("five_finger")
 actions = HandActions(info, read_catalog(Path(sys.argv[1])), Path(sys.argv[2]))

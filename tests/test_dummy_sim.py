@@ -6,7 +6,7 @@ import numpy as np
 
 from services.hal_dummy.sim import DummyHand, VirtualObject
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 DT = 0.002
 

@@ -19,19 +19,19 @@ from schemas.messages import ErrorCode, ErrorReply, GoalAccepted, GraspGoal
 from services.hal_heri.xbot2_wire import ServiceTimeoutError, ShortBufferError, decode_state
 from zee import bus, exitcodes
 from zee.errors import HandDescriptionError, LimitExceeded, RpcError, Unreachable, ZeeError
-from zee.expr import ExpressionError, compile_expression
 from zee.keys import InvalidHandId, validate_hand_id
+from zee.model.expr import ExpressionError, compile_expression
 
 # The cores: no transport, so they are importable, testable and reusable without Zenoh.
 CORES = [
     "zee.errors",
     "zee.keys",
     "zee.exitcodes",
-    "zee.model",
-    "zee.actions",
+    "zee.model.hand",
+    "zee.catalog.actions",
     "zee.halcore",
-    "services.extractor.extract",
-    "services.extractor.custom",
+    "zee.extraction.extract",
+    "zee.extraction.custom",
     "services.commander.core",
 ]
 

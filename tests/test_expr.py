@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from zee.expr import ExpressionError, compile_expression, evaluate
+from zee.model.expr import ExpressionError, compile_expression, evaluate
 
 
 def test_heri_expressions_evaluate_like_the_formula() -> None:

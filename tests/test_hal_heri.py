@@ -45,7 +45,7 @@ from services.hal_heri.hal import HERI_MOTOR_STIFFNESS, HeriConfig, HeriFault, H
 from services.hal_heri.xbot2_client import Endpoints, XBot2Client
 from zee import bus
 from zee.hal import HalRunner, Reference
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(60)]
 

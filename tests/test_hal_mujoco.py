@@ -17,13 +17,13 @@ from conftest import corpus_files, wait_streamed
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from schemas.sim import Scene
 from services.commander.core import MIN_TOLERANCE, TOLERANCE_FRACTION
-from services.hal_mujoco.build import COUPLING_ERROR_BOUND
-from services.hal_mujoco.scene import SceneError, load_scene, scene_path, shipped_scenes
-from services.hal_mujoco.sim import SimHand
 from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.physics.build import COUPLING_ERROR_BOUND
+from zee.physics.scene import SceneError, load_scene, scene_path, shipped_scenes
+from zee.physics.sim import SimHand
 from zee.stack import Stack
 
 pytestmark = pytest.mark.timeout(600)

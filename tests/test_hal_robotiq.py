@@ -28,7 +28,7 @@ from services.hal_robotiq.service import RATE_HZ
 from zee import bus
 from zee.client import HandClient
 from zee.hal import HalRunner
-from zee.model import HandModel
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 pytestmark = pytest.mark.process

@@ -19,19 +19,19 @@ from handtext import SRDF, URDF, write_hand
 
 from schemas.catalog import InnerAction
 from schemas.custom import ComposedDefinition, Defined, DefinitionRequest, Described, GenericDefinition
-from services.extractor.custom import (
+from zee import bus
+from zee.bus import RpcError
+from zee.errors import BadExpression, DegenerateMesh, LimitExceeded
+from zee.extraction.custom import (
     HandActions,
     definition_yaml,
     definitions_path,
     definitions_text,
     write_definitions,
 )
-from zee import bus
-from zee.bus import RpcError
-from zee.errors import BadExpression, DegenerateMesh, LimitExceeded
-from zee.expr import ExpressionError, compile_expression
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.expr import ExpressionError, compile_expression
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PROBE = """
 import json, sys, time
 from zee.errors import ZeeError
-from zee.model import HandModel
+from zee.model.hand import HandModel
 start = time.perf_counter()
 try:
     HandModel(sys.argv[1], sys.argv[2])

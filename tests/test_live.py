@@ -406,7 +406,7 @@ def test_grasp_goal_is_one_of_closure_or_aperture_in_code_and_schema() -> None:
     from services.commander.core import HandController
     from zee.bus import RpcError
     from zee.hands import bundled
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
     with pytest.raises(msgspec.ValidationError, match="exactly one"):
         msgspec.json.decode(b'{"action": "trig", "closure": 5, "aperture": 0.01}', type=GraspGoal)

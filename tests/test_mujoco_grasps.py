@@ -18,12 +18,12 @@ from conftest import corpus_files, seeded_catalogs, wait_streamed
 
 from schemas.messages import ErrorCode, GoalStatus, GraspGoal, HandState
 from schemas.sim import BaseMove, SimStatus, StatusRequest
-from services.hal_mujoco.build import COUPLING_ERROR_BOUND
 from services.hal_mujoco.service import sim_key
 from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.physics.build import COUPLING_ERROR_BOUND
 from zee.stack import Stack
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(600)]

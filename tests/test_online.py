@@ -14,11 +14,11 @@ from statewatch import StateWatch, positions
 
 from schemas import ActionCatalog, MultiPinchTight, PinchTight
 from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal
-from services.extractor.geometry import TipGeometry
 from zee import bus
 from zee.client import HandClient
+from zee.extraction.geometry import TipGeometry
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from zee import packages as packages_module
-from zee.packages import PackageIndex
+from zee.model import packages as packages_module
+from zee.model.packages import PackageIndex
 
 
 def package(directory: Path, name: str) -> Path:

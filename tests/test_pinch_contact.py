@@ -14,8 +14,8 @@ import pytest
 from conftest import load_hand
 from test_clearance import extremes
 
-from services.extractor.pinch import CONTACT_RESOLUTION, PinchSearch
-from zee.model import HandModel
+from zee.extraction.pinch import CONTACT_RESOLUTION, PinchSearch
+from zee.model.hand import HandModel
 
 REFERENCE_RESOLUTION = 1e-9  # m: what 20+ bisections give on these hands, as the search did before
 

@@ -16,10 +16,10 @@ from PIL import Image
 
 from tests.handtext import URDF
 from zee import render
-from zee.catalog_io import write_catalog
+from zee.catalog.files import write_catalog
 from zee.errors import ZeeError
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 # Every bundled hand; from the corpus the two big mesh hands (SCHUNK SVH: DAE, HERI II: STL with non-linear
 # mimics) and two primitive ones. The Robotiq and qb hands draw the same way and would only add time.
@@ -190,9 +190,9 @@ def test_xacro_arguments_reach_the_drawn_hand(tmp_path: Path) -> None:
 
 @pytest.mark.process
 def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> None:
-    from services.extractor.service import HandSource
     from zee import bus
-    from zee.handinput import HandOptions
+    from zee.catalog.source import HandSource
+    from zee.model.handinput import HandOptions
     from zee.viewer import Viewer
 
     xacro = prefixed_tiny_hand(tmp_path)

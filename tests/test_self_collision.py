@@ -19,8 +19,8 @@ from wildhands import wild_extraction, wild_files, wild_model
 
 from schemas import ActionCatalog, MultiPinchTight, PinchLoose, PinchTight
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
-from services.extractor.extract import extract
-from zee.model import HandModel
+from zee.extraction.extract import extract
+from zee.model.hand import HandModel
 
 WILD_HANDS = ["allegro", "shadow", "robotiq_2f85", "panda"]
 

@@ -21,12 +21,12 @@ from handtext import write_mixed_hand
 
 from schemas.messages import ErrorReply, GoalResult, GoalStatus, GraspGoal, HandState, JointSetpoint
 from services.commander.service import HAL_STALE_S
-from services.extractor.extract import extract
 from services.hal_dummy.service import DummyHal
 from services.hal_dummy.sim import DummyHand
 from zee import bus, credentials
 from zee.client import HandClient
-from zee.model import HandModel
+from zee.extraction.extract import extract
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 pytestmark = pytest.mark.timeout(300)
@@ -235,7 +235,8 @@ def test_a_failing_hand_is_isolated_and_its_goal_ends_with_the_reason(tmp_path: 
                                                                       caplog: pytest.LogCaptureFixture) -> None:
     """Defence in depth: whatever makes one hand's control step raise, the others keep their streams."""
     from services.commander.service import CommanderService
-    from services.extractor.service import ExtractorService, HandSource
+    from services.extractor.service import ExtractorService
+    from zee.catalog.source import HandSource
     from zee.hal import HalRunner
 
     urdf, srdf = write_mixed_hand(tmp_path)

@@ -31,7 +31,7 @@ from websockets.sync.client import connect
 
 from zee import bus
 from zee.hands import bundled
-from zee.model import HandModel
+from zee.model.hand import HandModel
 from zee.stack import Stack
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]  # the test itself takes ~15 s

@@ -10,10 +10,10 @@ from conftest import tiered
 from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
-from services.extractor.extract import extract
 from zee import cli
-from zee.model import HandModel
-from zee.srdf import UnknownEndEffector
+from zee.extraction.extract import extract
+from zee.model.hand import HandModel
+from zee.model.srdf import UnknownEndEffector
 
 PANDA_ARM = [f"panda_joint{i}" for i in range(1, 8)]
 

@@ -10,12 +10,12 @@ from wildhands import wild_files, wild_path
 
 from zee import cli
 from zee.errors import HandDescriptionError, UnknownReference
-from zee.handinput import HandOptions
-from zee.kintree import NotAHand
-from zee.model import HandModel
-from zee.packages import PackageIndex, UnresolvedPackage
-from zee.srdf import NoFingers
-from zee.xacrofile import BadXacroArgument
+from zee.model.hand import HandModel
+from zee.model.handinput import HandOptions
+from zee.model.kintree import NotAHand
+from zee.model.packages import PackageIndex, UnresolvedPackage
+from zee.model.srdf import NoFingers
+from zee.model.xacrofile import BadXacroArgument
 
 BOX = '<collision><geometry><box size="0.01 0.01 0.04"/></geometry></collision>'
 

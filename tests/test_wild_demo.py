@@ -11,7 +11,7 @@ import pytest
 from wildhands import ROOT, wild_extraction, wild_files, wild_model
 
 from zee import bus
-from zee.catalog_io import write_catalog
+from zee.catalog.files import write_catalog
 from zee.logtools import decode, iter_log, recorded_setpoints
 
 pytestmark = pytest.mark.process

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from services.extractor.extract import Extraction, extract
-from zee.model import HandModel
+from zee.extraction.extract import Extraction, extract
+from zee.model.hand import HandModel
 
 ROOT = Path(__file__).resolve().parents[1]
 WILD = Path(os.environ.get("ZEE_HANDS_WILD", ROOT.parent / "shared" / "hands-wild"))

@@ -24,6 +24,7 @@ from schemas import ActionCatalog, MultiPinchTight, PinchLoose, PinchTight, Sing
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE, ActionListing
 from schemas.messages import GoalResult, GoalStatus, GraspGoal
 from zee import access, bus, credentials
+from zee.catalog.source import resolve_hand
 from zee.cliargs import (
     add_session_arguments,
     console,
@@ -36,30 +37,17 @@ from zee.client import HandClient
 from zee.discovery import need, settle, wait_alive
 from zee.errors import ZeeError
 from zee.exitcodes import EXIT_CODES, EXIT_FAILED, EXIT_OK, EXIT_UNREACHABLE, run_command
-from zee.handinput import HandOptions
 from zee.hands import DEFAULT_HAND, bundled
 from zee.lifecycle import AlreadyServed
+from zee.model.handinput import HandOptions
 from zee.stack import Stack, default_catalog_dir, default_log_dir
 
 if TYPE_CHECKING:
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 stdout: Console = console()
 stderr: Console = console(stderr=True)
 
-
-
-def resolve_hand(urdf: str | None, srdf: str | None) -> tuple[Path, Path | None]:
-    """URDF (+ SRDF) paths from the arguments: files, a bundled hand's name, or nothing (the default hand).
-    Without an SRDF the fingers are inferred from the URDF."""
-    hands = bundled()
-    if urdf is None or (srdf is None and urdf in hands):
-        name = urdf or DEFAULT_HAND
-        return hands[name]
-    if srdf is None and not Path(urdf).suffix:
-        known = ", ".join(hands)
-        raise ZeeError(f"'{urdf}' is neither a URDF file nor one of the bundled hands: {known}")
-    return Path(urdf), Path(srdf) if srdf is not None else None
 
 
 # --------------------------------------------------------------------------------------------- extract
@@ -131,9 +119,8 @@ def _tolerance(text: str) -> float:
 def cmd_extract(args: argparse.Namespace) -> int:
     import time
 
-    from services.extractor.extract import extract
-    from services.extractor.service import require_actions
-    from zee.catalog_io import write_catalog
+    from zee.catalog.files import write_catalog
+    from zee.extraction.extract import extract, require_actions
 
     urdf, srdf = resolve_hand(args.urdf, args.srdf)
     options = HandOptions.from_args(args)
@@ -165,7 +152,7 @@ def cmd_extract(args: argparse.Namespace) -> int:
 
 def cmd_srdf(args: argparse.Namespace) -> int:
     """Write the SRDF zee infers for a URDF (fingers, palm, open pose, adjacent links) for review."""
-    from zee.catalog_io import write_atomic
+    from zee.catalog.files import write_atomic
 
     hand = HandOptions.from_args(args).load(Path(args.urdf), None)
     if args.output:
@@ -194,10 +181,10 @@ def _hand_source(args: argparse.Namespace) -> tuple[str, str, HandOptions]:
 
 
 def _check_scene(source: str, scene: str | None, options: HandOptions) -> None:
-    from services.hal_mujoco.service import load
-    from services.hal_mujoco.sim import SimHand
+    from zee.physics.scene import hand_in_scene
+    from zee.physics.sim import SimHand
 
-    _, model, parsed, path = load(source, scene, options)
+    _, model, parsed, path = hand_in_scene(source, scene, options)
     SimHand(model, parsed, path)  # raises the scene's typed error (an object inside the hand, ...)
 
 
@@ -348,7 +335,7 @@ def demo_goals(catalog: ActionListing, open_gaps: dict[tuple[str, ...], float] |
 
 def _open_gaps(catalogs: Path, hand: str) -> dict[tuple[str, ...], float]:
     """elements -> tip distance at the open pose, for the tight pinches of the catalog the extractor wrote."""
-    from zee.catalog_io import catalog_paths, read_catalog
+    from zee.catalog.files import catalog_paths, read_catalog
 
     try:
         catalog = read_catalog(catalog_paths(catalogs, hand)[1])
@@ -422,7 +409,7 @@ def _extractor(session: zenoh.Session, args: argparse.Namespace, rpc: str | None
 
 def cmd_define(args: argparse.Namespace) -> int:
     from schemas.custom import Defined, DefinitionFile, DefinitionRequest
-    from zee.catalog_io import read_structured
+    from zee.catalog.files import read_structured
 
     definitions = read_structured(Path(args.file), DefinitionFile).actions
     with open_client_session(args) as session:

@@ -43,7 +43,7 @@ import numpy as np
 from schemas.catalog import ActionCatalog, Contact, MultiPinchTight, PinchLoose, PinchTight
 from zee.errors import ZeeError
 from zee.exitcodes import run_command
-from zee.handinput import HandOptions
+from zee.model.handinput import HandOptions
 
 # matplotlib, pinocchio and the hand model are imported where they are used: `zee --help` and every other
 # subcommand import this module to list `render`, and should not pay for them.
@@ -53,7 +53,7 @@ if TYPE_CHECKING:
     from matplotlib.typing import RcKeyType
 
     from schemas.catalog import AnyAction
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 DPI = 100
 TILE_PX = (320, 340)  # one tile of a sheet: drawing plus a two-line caption
@@ -671,10 +671,10 @@ def select_action(catalog: ActionCatalog, name: str, elements: Sequence[str] | N
 
 def _load_catalog(hand: HandModel, path: str | None) -> ActionCatalog:
     if path is None:
-        from services.extractor.extract import extract
+        from zee.extraction.extract import extract
 
         return extract(hand).catalog
-    from zee.catalog_io import read_catalog
+    from zee.catalog.files import read_catalog
 
     catalog = read_catalog(Path(path))
     if (catalog.urdf_sha256, catalog.srdf_sha256) != (hand.urdf_sha256, hand.srdf_sha256):
@@ -685,10 +685,10 @@ def _load_catalog(hand: HandModel, path: str | None) -> ActionCatalog:
 def cmd_render(args: argparse.Namespace) -> int:
     import time
 
-    from zee.cli import resolve_hand  # at call time: zee.cli imports this module
+    from zee.catalog.source import resolve_hand
 
     if args.sim:  # the physics scene through MuJoCo's offscreen renderer
-        from services.hal_mujoco.service import render_scene
+        from zee.physics.picture import render_scene
 
         return render_scene(args.urdf, args.srdf, args.sim, args.output)
     urdf, srdf = resolve_hand(args.urdf, args.srdf)

@@ -35,8 +35,8 @@ from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
 from zee.exitcodes import run_command
-from zee.handinput import HandOptions
 from zee.keys import CATALOG, MODEL, STATE
+from zee.model.handinput import HandOptions
 from zee.render import HandPoser, choose_view, kind_of
 
 # viser, pinocchio, the hand model and the client are imported where they are used, so that listing `view`
@@ -45,9 +45,9 @@ if TYPE_CHECKING:
     import viser
 
     from schemas.catalog import AnyAction
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
     from zee.client import HandClient
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 log = logging.getLogger("zee.viewer")
 
@@ -454,7 +454,7 @@ class Viewer:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
 
     sources = [HandSource.parse(text) for text in args.hand]
     if len({s.hand for s in sources}) != len(sources):

@@ -33,7 +33,7 @@ from schemas.messages import (
     OnStall,
     PhaseResult,
 )
-from zee.actions import ActionIndex
+from zee.catalog.actions import ActionIndex
 from zee.errors import RpcError
 
 # No progress for this long while the reference is ahead, and no contact reported → stalled ... (A contact the

@@ -13,7 +13,6 @@ import argparse
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
@@ -29,61 +28,18 @@ from schemas.custom import (
     Undefined,
     UndefineRequest,
 )
-from services.extractor.custom import HandActions, definitions_path
-from services.extractor.extract import extract
 from zee import bus
-from zee.catalog_io import CatalogFileError, catalog_paths, read_catalog, write_catalog
+from zee.catalog.files import CatalogFileError, catalog_paths, read_catalog, write_catalog
+from zee.catalog.source import HandSource
 from zee.cliargs import add_service_arguments, endpoint_text, open_session_from_args
-from zee.errors import HandDescriptionError, ZeeError
-from zee.handinput import HandOptions
+from zee.errors import ZeeError
+from zee.extraction.custom import HandActions, definitions_path
+from zee.extraction.extract import extract, require_actions
 from zee.lifecycle import claim
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.model.handinput import HandOptions
 
 log = logging.getLogger("zee.extractor")
-
-
-@dataclass(frozen=True)
-class HandSource:
-    hand: str | None  # None: the URDF's robot name
-    urdf: Path
-    srdf: Path | None  # None: the fingers are inferred from the URDF
-
-    @classmethod
-    def parse(cls, text: str) -> HandSource:
-        """`HAND=URDF[,SRDF]`, `URDF[,SRDF]` (the hand id is the robot name), or the name of a bundled hand."""
-        from zee.hands import bundled
-
-        hand, sep, files = text.rpartition("=") if "=" in text else ("", "", text)
-        urdf, _, srdf = files.partition(",")
-        if not sep and "," not in text and not Path(urdf).suffix:
-            hands = bundled()
-            if text not in hands:
-                raise ZeeError(f"'{text}' is not a bundled hand ({', '.join(hands)}); use HAND=URDF[,SRDF]")
-            return cls(text, *hands[text])
-        if not urdf:
-            raise ZeeError(f"'{text}': use HAND=URDF[,SRDF]")
-        return cls(bus.validate_hand_id(hand) if sep else None, Path(urdf), Path(srdf) if srdf else None)
-
-    def load(self, options: HandOptions | None = None) -> tuple[str, HandModel]:
-        """(hand id, model): the id is the given one, else the URDF's robot name."""
-        model = (options or HandOptions()).load(self.urdf, self.srdf)
-        return self.hand or bus.validate_hand_id(model.name), model
-
-
-class NoActions(HandDescriptionError):
-    """Extraction found nothing: never a silent empty catalog."""
-
-    code = "no_actions"
-
-
-def require_actions(hand: HandModel, catalog: ActionCatalog) -> ActionCatalog:
-    """`catalog`, or NoActions saying which fingers were examined and why nothing came out."""
-    if catalog.actions:
-        return catalog
-    reasons = "; ".join(f"{r.kind} {' '.join(r.elements)}: {r.reason}" for r in catalog.rejected) or "no candidate"
-    fingers = ", ".join(f.name for f in hand.fingers)
-    raise NoActions(f"no actions: fingers {fingers} ({hand.choice.reason}); rejected: {reasons}",
-                    hand.srdf_path or hand.urdf_path)
 
 
 def load_catalog(hand_id: str, hand: HandModel, catalog_dir: Path | None) -> ActionCatalog:

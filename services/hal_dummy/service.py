@@ -16,8 +16,8 @@ from zee import bus
 from zee.cliargs import add_service_arguments, embedded_port, positive, session_config_from_args
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
-from zee.handinput import HandOptions
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.model.handinput import HandOptions
 
 log = logging.getLogger("zee.hal_dummy")
 MAX_STEP_PERIODS = 5  # one simulation step covers at most this many loop periods
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
 
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s hal_dummy %(levelname)s %(message)s")

@@ -20,7 +20,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 PENETRATION_ALLOWED = 5e-4  # m: tips pinched "until they touch" may meet; deeper overlap is blocked
 

@@ -44,7 +44,7 @@ import zmq
 from schemas.messages import Fault
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, Hal, JointLimit, Reference, Sensed
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 from .urdf_joints import UrdfError, parse_urdf_joints
 from .xbot2_client import Endpoints, XBot2Client

@@ -31,7 +31,7 @@ from zee.cliargs import (
 )
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
-from zee.handinput import HandOptions
+from zee.model.handinput import HandOptions
 
 from .hal import HERI_MOTOR_STIFFNESS, HeriConfig, HeriHal
 from .xbot2_client import Endpoints

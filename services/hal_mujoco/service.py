@@ -9,7 +9,6 @@ runs faster than real time on the simulated clock. Besides the HAL keys it serve
 from __future__ import annotations
 
 import argparse
-import io
 import logging
 import os
 import threading
@@ -26,14 +25,15 @@ import zenoh
 
 from schemas.messages import ErrorCode
 from schemas.sim import BaseMove, Scene, SimStatus, Snapshot, SnapshotRequest, StatusRequest
-from services.hal_mujoco.scene import load_scene, scene_path
-from services.hal_mujoco.sim import SimHand, real_time_factor
 from zee import bus
 from zee.cliargs import positive
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
-from zee.handinput import HandOptions
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.model.handinput import HandOptions
+from zee.physics.picture import png_bytes, render, write_picture
+from zee.physics.scene import hand_in_scene
+from zee.physics.sim import SimHand, real_time_factor
 
 log = logging.getLogger("zee.hal_mujoco")
 
@@ -125,45 +125,6 @@ class MujocoHal(Hal):
         ]
 
 
-def render(model: mujoco.MjModel, data: mujoco.MjData, width: int, height: int) -> np.ndarray:
-    """RGB image from the scene's overview camera (offscreen GL: EGL by default, MUJOCO_GL=osmesa also works)."""
-    with mujoco.Renderer(model, height, width) as renderer:
-        renderer.update_scene(data, camera="overview")
-        return renderer.render()
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    from PIL import Image
-
-    out = io.BytesIO()
-    Image.fromarray(image).save(out, format="PNG")
-    return out.getvalue()
-
-
-def write_picture(sim: SimHand, output: Path, width: int = 640, height: int = 480) -> int:
-    """The scene after 0.5 s of physics (objects settled, hand open) as a PNG; an exit code."""
-    sim.step(0.5)
-    try:
-        output.write_bytes(png_bytes(render(sim.model, sim.data, width, height)))
-    except Exception as exc:  # no GL, or an unwritable path
-        log.error("cannot render the scene: %s", exc)
-        return 1
-    log.info("wrote %s", output)
-    return 0
-
-
-def render_scene(urdf: str | None, srdf: str | None, scene_arg: str, output: str | None) -> int:
-    """`zee render --sim SCENE`: the hand given (or the scene's own) in the scene, to ``output``."""
-    from zee.cli import resolve_hand
-
-    path = scene_path(scene_arg)
-    scene = load_scene(path)
-    hand_files = resolve_hand(urdf, srdf) if urdf else resolve_hand(scene.hand, None)
-    model = HandModel(*hand_files)
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    return write_picture(SimHand(model, scene, path), Path(output or f"{path.stem}.png"))
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="zee-hal-mujoco",
@@ -186,22 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def load(hand_arg: str, scene_arg: str | None,
-         options: HandOptions | None = None) -> tuple[str, HandModel, Scene, Path | None]:
-    """Hand id, model, scene and scene file from the command-line values; typed errors."""
-    from services.extractor.service import HandSource
-
-    hand, model = HandSource.parse(hand_arg).load(options or HandOptions())
-    path = scene_path(scene_arg) if scene_arg else None
-    scene = load_scene(path) if path else Scene()
-    return hand, model, scene, path
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s hal_mujoco %(levelname)s %(message)s")
     try:
-        hand, model, scene, path = load(args.hand, args.scene, HandOptions.from_args(args))
+        hand, model, scene, path = hand_in_scene(args.hand, args.scene, HandOptions.from_args(args))
         hal = MujocoHal(hand, model, scene, path, rate_hz=args.rate, speed=args.speed,
                         self_collision=args.self_collision)
     except (ZeeError, ValueError) as exc:

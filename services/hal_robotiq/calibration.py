@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 from .registers import GripperSpec
 
@@ -31,7 +31,7 @@ class KnuckleMap:
 
     @classmethod
     def from_model(cls, model: HandModel, spec: GripperSpec) -> KnuckleMap:
-        from services.extractor.geometry import TipGeometry  # the extractor's tip shapes and distance
+        from zee.extraction.geometry import TipGeometry  # the extractor's tip shapes and distance
 
         if len(model.actuated) != 1 or len(model.fingers) != 2:
             raise ValueError(f"a Robotiq 2F model has one actuated joint and two fingers; this one has "

@@ -46,7 +46,7 @@ import numpy as np
 from schemas.messages import Fault
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, Hal, JointLimit, Reference, Sensed
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 from .calibration import KnuckleMap
 from .link import LinkError, LinkFault, ModbusLink, Target

@@ -25,7 +25,7 @@ from zee import bus
 from zee.cliargs import add_service_arguments, embedded_port, positive, session_config_from_args
 from zee.errors import ZeeError
 from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
-from zee.handinput import HandOptions
+from zee.model.handinput import HandOptions
 
 from .emulator import _tcp_address
 from .hal import RobotiqConfig, RobotiqHal
@@ -81,7 +81,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
 
     args = parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,

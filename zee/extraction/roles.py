@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 FLEXION, ABDUCTION = "flexion", "abduction"
 MAX_FLEXION_ANGLE = 45.0  # degrees between a flexion joint's axis and the finger's flexion axis

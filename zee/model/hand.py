@@ -29,7 +29,6 @@ from schemas.hand import (
     JointType,
     MimicInfo,
 )
-from zee import limits
 from zee.errors import (
     BadExpression,
     DegenerateMesh,
@@ -39,14 +38,15 @@ from zee.errors import (
     NoActuatedJoint,
     UnknownReference,
 )
-from zee.expr import ExpressionError, Fn, compile_expression, evaluate
-from zee.kintree import ChainSpec, KinTree
-from zee.packages import PackageIndex
-from zee.srdf import HandChoice, Srdf
-from zee.srdfwriter import write_srdf
-from zee.urdferrors import captured_stderr, explain
-from zee.xacrofile import BadXacroArgument, check_declared, expand, is_xacro
-from zee.xmlfile import XmlDocument, parse_xml, read_text
+from zee.model import limits
+from zee.model.expr import ExpressionError, Fn, compile_expression, evaluate
+from zee.model.kintree import ChainSpec, KinTree
+from zee.model.packages import PackageIndex
+from zee.model.srdf import HandChoice, Srdf
+from zee.model.srdfwriter import write_srdf
+from zee.model.urdferrors import captured_stderr, explain
+from zee.model.xacrofile import BadXacroArgument, check_declared, expand, is_xacro
+from zee.model.xmlfile import XmlDocument, parse_xml, read_text
 
 MOVING_TYPES = ("revolute", "prismatic", "continuous")
 log = logging.getLogger("zee.model")
@@ -133,7 +133,7 @@ class Finger:
 class HandModel:
     """Kinematics, joints, fingers and collision geometry of one hand.
 
-    `srdf` may be None: the fingers are then inferred from the URDF's tree (`zee.kintree`), and `srdf_text` is
+    `srdf` may be None: the fingers are then inferred from the URDF's tree (`zee.model.kintree`), and `srdf_text` is
     the SRDF zee would write for them (its SHA-256 is the catalog's `srdf_sha256`). `.xacro` files are expanded
     with `xacro_args` and the files' defaults; `package://` and `$(find ...)` resolve through `packages`.
     Only joints below the palm belong to the hand: every other moving joint is of kind `outside`, held at its

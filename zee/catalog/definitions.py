@@ -26,8 +26,8 @@ from pathlib import Path
 import msgspec
 
 from schemas.custom import Definition, DefinitionFile
-from zee.catalog_io import CatalogFileError, parse_structured, read_structured, to_yaml, write_atomic
-from zee.limits import check_file_size
+from zee.catalog.files import CatalogFileError, parse_structured, read_structured, to_yaml, write_atomic
+from zee.model.limits import check_file_size
 
 log = logging.getLogger("zee.extractor")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 from xml.parsers import expat
 
 from zee.errors import MissingFile, XmlSyntaxError
-from zee.limits import check_file_size
+from zee.model.limits import check_file_size
 
 
 @dataclass

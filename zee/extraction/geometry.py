@@ -17,8 +17,8 @@ import numpy as np
 import pinocchio as pin
 
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
-from services.extractor.clearance import SLACK
-from zee.model import HandModel
+from zee.extraction.clearance import SLACK
+from zee.model.hand import HandModel
 
 
 @dataclass(frozen=True)

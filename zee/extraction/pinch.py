@@ -22,10 +22,10 @@ from itertools import combinations
 
 import numpy as np
 
-from services.extractor.clearance import Clearance
-from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, TipGeometry, Witness
-from services.extractor.selfcollision import Block, Pair, SelfCollision
-from zee.model import HandModel
+from zee.extraction.clearance import Clearance
+from zee.extraction.geometry import DEFAULT_CONTACT_TOLERANCE, TipGeometry, Witness
+from zee.extraction.selfcollision import Block, Pair, SelfCollision
+from zee.model.hand import HandModel
 
 PENETRATION_TARGET = 1e-3  # the search aims 1 mm into contact, so a found contact is unambiguous
 MAX_STEP = 0.5  # rad (or m) per descent step

@@ -4,7 +4,7 @@ End effector choice (every `<end_effector>` is considered):
 
 * an end effector whose group has subgroups has those subgroups as fingers;
 * one whose group has none (MoveIt's usual `hand` group of links and joints) gets its fingers inferred inside
-  the group, from the group's topmost link down (`zee.kintree`);
+  the group, from the group's topmost link down (`zee.model.kintree`);
 * one that comes out with fewer than two fingers but names a chain as `parent_group` is a *per-finger* end
   effector (as Shadow's `rh_fftip_ee`): that chain is one finger, and all per-finger end effectors together are
   one candidate hand;
@@ -26,8 +26,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from zee.errors import HandDescriptionError, UnknownReference, ZeeError
-from zee.kintree import ChainSpec, KinTree, NotAHand
-from zee.xmlfile import XmlDocument
+from zee.model.kintree import ChainSpec, KinTree, NotAHand
+from zee.model.xmlfile import XmlDocument
 
 
 class UnknownEndEffector(ZeeError):

@@ -9,9 +9,11 @@ import mujoco
 import numpy as np
 
 from schemas.sim import Scene, SceneObject, Shape
-from services.hal_mujoco.build import CONTACT_SOLREF, WORLD_CONAFFINITY, WORLD_CONTYPE, rpy_quat
-from zee.catalog_io import read_structured
+from zee.catalog.files import read_structured
 from zee.errors import HandDescriptionError
+from zee.model.hand import HandModel
+from zee.model.handinput import HandOptions
+from zee.physics.build import CONTACT_SOLREF, WORLD_CONAFFINITY, WORLD_CONTYPE, rpy_quat
 
 TABLE_THICKNESS = 0.04  # m
 SIZES = {Shape.BOX: 3, Shape.SPHERE: 1, Shape.CYLINDER: 2, Shape.MESH: 3}
@@ -65,6 +67,18 @@ def load_scene(path: Path) -> Scene:
         elif obj.mesh is not None:
             raise SceneError(f"`mesh` is only for shape mesh, not {obj.shape.value}", path, None, f"{where}.mesh")
     return scene
+
+
+def hand_in_scene(hand_arg: str, scene_arg: str | None,
+                  options: HandOptions | None = None) -> tuple[str, HandModel, Scene, Path | None]:
+    """Hand id, model, scene and scene file from the command-line values (`HAND=URDF,SRDF`, a scene file or
+    shipped name, or none); typed errors."""
+    from zee.catalog.source import HandSource
+
+    hand, model = HandSource.parse(hand_arg).load(options or HandOptions())
+    path = scene_path(scene_arg) if scene_arg else None
+    scene = load_scene(path) if path else Scene()
+    return hand, model, scene, path
 
 
 def mesh_file(scene_file: Path, obj: SceneObject) -> Path:

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 from xml.sax.saxutils import quoteattr
 
 if TYPE_CHECKING:
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 
 def _comment(text: str) -> str:

@@ -1,6 +1,6 @@
 """The MuJoCo model of a hand (and its scene), built from zee's own hand model.
 
-The hand comes from :class:`zee.model.HandModel` (the same URDF + SRDF the extractor reads), not from
+The hand comes from :class:`zee.model.hand.HandModel` (the same URDF + SRDF the extractor reads), not from
 MuJoCo's URDF importer: Pinocchio has already merged fixed links, resolved ``package://`` meshes and loaded
 every mesh format coal reads (``.dae`` included), and zee's couplings and joint roles are the ones the
 catalog was extracted with. One MuJoCo body per Pinocchio joint, welded under a mocap base body.
@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 import pinocchio as pin
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 KP_ERROR = 0.05  # fraction of the joint range at which the actuator gives its full effort
 TRACK_LAG = 0.01  # fraction of the range a joint may lag behind a ramp at its velocity limit

@@ -15,9 +15,9 @@ import pinocchio as pin
 
 from schemas.messages import BlockedBy
 from schemas.sim import ObjectState, Scene
-from services.hal_mujoco.build import TIMESTEP, HandIndex, build_hand, hand_collisions, index_hand, rpy_quat
-from services.hal_mujoco.scene import SceneError, add_world
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.physics.build import TIMESTEP, HandIndex, build_hand, hand_collisions, index_hand, rpy_quat
+from zee.physics.scene import SceneError, add_world
 
 MOVED_WITH_HAND_M = 0.01  # an object whose offset from the hand changed less than this moved with it
 INSIDE_DEPTH_M = 1e-4  # penetration at the open pose that makes a scene refuse an object

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 from schemas.messages import ErrorCode
 from zee.errors import LimitExceeded, ZeeError
-from zee.limits import EXPRESSION_CHARS, EXPRESSION_DEPTH
+from zee.model.limits import EXPRESSION_CHARS, EXPRESSION_DEPTH
 
 Fn = Callable[[float], float]
 

@@ -16,7 +16,7 @@ import yaml
 
 from schemas import ActionCatalog
 from zee.errors import HandDescriptionError
-from zee.limits import check_file_size
+from zee.model.limits import check_file_size
 
 T = TypeVar("T")
 _Dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from zee.xacrofile import parse_xacro_args
+from zee.model.xacrofile import parse_xacro_args
 
 if TYPE_CHECKING:
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 
 @dataclass(frozen=True)
@@ -47,8 +47,8 @@ class HandOptions:
         return out + ([f"--end-effector={self.end_effector}"] if self.end_effector else [])
 
     def load(self, urdf: str | Path, srdf: str | Path | None, open_state: str = "open") -> HandModel:
-        from zee.model import HandModel  # Pinocchio is imported only when a hand is loaded
-        from zee.packages import PackageIndex
+        from zee.model.hand import HandModel  # Pinocchio is imported only when a hand is loaded
+        from zee.model.packages import PackageIndex
 
         return HandModel(
             urdf, srdf, open_state, packages=PackageIndex.from_env(self.package_paths),

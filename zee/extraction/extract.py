@@ -30,11 +30,12 @@ from schemas import (
     TipFlex,
     Trig,
 )
-from services.extractor.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
-from services.extractor.pinch import PinchSearch
-from services.extractor.roles import FLEXION, JointRole, joint_roles
-from services.extractor.selfcollision import SelfCollision
-from zee.model import HandModel
+from zee.errors import HandDescriptionError
+from zee.extraction.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
+from zee.extraction.pinch import PinchSearch
+from zee.extraction.roles import FLEXION, JointRole, joint_roles
+from zee.extraction.selfcollision import SelfCollision
+from zee.model.hand import HandModel
 
 Progress = Callable[[str, int, int], None]
 KINEMATIC, REFERENCE = "kinematic", "reference"
@@ -45,6 +46,22 @@ MIN_TRAVEL = 0.01  # an action stopped by self-collision before 1 % of its way d
 class Extraction:
     catalog: ActionCatalog
     queries: int  # distance queries made by the pinch search
+
+
+class NoActions(HandDescriptionError):
+    """Extraction found nothing: never a silent empty catalog."""
+
+    code = "no_actions"
+
+
+def require_actions(hand: HandModel, catalog: ActionCatalog) -> ActionCatalog:
+    """`catalog`, or NoActions saying which fingers were examined and why nothing came out."""
+    if catalog.actions:
+        return catalog
+    reasons = "; ".join(f"{r.kind} {' '.join(r.elements)}: {r.reason}" for r in catalog.rejected) or "no candidate"
+    fingers = ", ".join(f.name for f in hand.fingers)
+    raise NoActions(f"no actions: fingers {fingers} ({hand.choice.reason}); rejected: {reasons}",
+                    hand.srdf_path or hand.urdf_path)
 
 
 def extract(

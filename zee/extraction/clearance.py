@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from zee.model import HandModel
+from zee.model.hand import HandModel
 
 Pair = tuple[int, int]
 SLACK = 1e-6  # m: a certified bound must clear a threshold by this much (coal's distances are that exact)

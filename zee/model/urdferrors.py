@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 from zee.errors import HandDescriptionError
-from zee.xmlfile import XmlDocument
+from zee.model.xmlfile import XmlDocument
 
 _LOCK = threading.Lock()
 _NAMED = re.compile(r"\b(joint|link)\s*\[([^\]]*)\]", re.IGNORECASE)

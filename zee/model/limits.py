@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 from zee.errors import LimitExceeded
 
 if TYPE_CHECKING:
-    from zee.xmlfile import XmlDocument
+    from zee.model.xmlfile import XmlDocument
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,8 @@ import msgspec
 from schemas import ActionCatalog, AnyAction, HandInfo
 from schemas.custom import Definition
 from schemas.messages import MSGPACK_ENCODER, ErrorCode
-from services.extractor.definitions import (
+from zee.catalog.actions import Resolver, definition_of
+from zee.catalog.definitions import (
     DefinitionStore,
     definition_yaml,
     definitions_path,
@@ -28,10 +29,9 @@ from services.extractor.definitions import (
     read_definitions,
     write_definitions,
 )
-from zee.actions import Resolver, definition_of
-from zee.catalog_io import CatalogFileError
+from zee.catalog.files import CatalogFileError
 from zee.errors import LimitExceeded, RpcError
-from zee.limits import DEFINITIONS
+from zee.model.limits import DEFINITIONS
 
 __all__ = ["EncodedCatalog", "HandActions", "definition_yaml", "definitions_path", "definitions_text",
            "read_definitions", "write_definitions"]

@@ -15,9 +15,9 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
-from zee import limits
 from zee.errors import HandDescriptionError, XmlSyntaxError, ZeeError
-from zee.packages import PackageIndex, UnresolvedPackage
+from zee.model import limits
+from zee.model.packages import PackageIndex, UnresolvedPackage
 
 _LOCK = threading.Lock()
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")

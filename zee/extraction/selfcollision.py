@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import coal
 import numpy as np
 
-from services.extractor.clearance import SLACK, Clearance
-from services.extractor.geometry import TipGeometry, Witness, convex
+from zee.extraction.clearance import SLACK, Clearance
+from zee.extraction.geometry import TipGeometry, Witness, convex
 
 PATH_SAMPLES = 20  # intervals along open → pose when a path is checked (21 poses)
 BISECTIONS = 12

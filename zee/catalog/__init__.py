@@ -1,0 +1,1 @@
+"""Action catalogs: their files, custom definitions, actions by name, and where a hand comes from."""
