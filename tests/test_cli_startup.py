@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from zee import cli
+from zee.cli import parser as cli
 
 HEAVY = ("numpy", "mcap", "pinocchio", "coal", "mujoco", "matplotlib", "viser", "zstandard", "lz4")
 

@@ -60,7 +60,7 @@ def test_demo_never_streams_nor_moves_the_panda_arm(tmp_path: Path) -> None:
 def test_the_demo_pinch_by_aperture_stays_within_what_the_tips_open_to() -> None:
     """LEAP's index-middle pinch opens to 10.4 mm: the demo's 20 mm goal was refused and `zee demo` exited 1."""
     from schemas.catalog import ActionListing, ActionSummary
-    from zee.cli import demo_goals
+    from zee.cli.embedded import demo_goals
 
     listing = ActionListing("h", [ActionSummary("pinch_tight", "pinch_tight", ["a", "b"], {"j": 1.0}),
                                   ActionSummary("pinch_tight", "pinch_tight", ["a", "c"], {"j": 1.0})])
