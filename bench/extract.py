@@ -13,7 +13,7 @@ same way, model load and xacro expansion included, without the baseline; target:
 Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
 *_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine); cpus, loadavg_start and
 loadavg_end say how busy the machine was; contact_resolution_m is the tip resolution pinch contacts are
-bisected to (services/extractor/pinch.py).
+bisected to (zee/extraction/pinch.py).
 Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
 """
 

@@ -1,4 +1,4 @@
-"""Clearance certificates (services/extractor/clearance.py) never claim more room than there is.
+"""Clearance certificates (zee/extraction/clearance.py) never claim more room than there is.
 
 Distances are measured here with a fresh Pinocchio placement and coal's own distance on the exact shapes
 (mesh–mesh for meshes), not with the search code; poses are random within the limits, near and far from the

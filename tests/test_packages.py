@@ -1,4 +1,4 @@
-"""Package lookups (zee.packages): one answer per lookup and one read per package.xml within an index."""
+"""Package lookups (zee.model.packages): one answer per lookup and one read per package.xml within an index."""
 
 from __future__ import annotations
 

@@ -111,7 +111,7 @@ class DegenerateMesh(HandDescriptionError):
 
 
 class LimitExceeded(HandDescriptionError):
-    """An input is larger than zee's configured limit (see zee/limits.py); the message says how to raise it."""
+    """An input is larger than zee's configured limit (see zee/model/limits.py); the message says how to raise it."""
 
     code = "limit_exceeded"
     reply_code = ErrorCode.LIMIT_EXCEEDED

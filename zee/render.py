@@ -23,6 +23,9 @@ at the palm side, turned 35° about the approach axis and raised 20°, so flexio
 picture's plane. Every tile of a sheet uses the same camera and framing (the bounding box of the open pose and
 of every action's pose), so tiles compare at a glance. A single action's image also shows, faintly behind, the
 open pose of the links the action moves.
+
+Over the ~400-line guide on purpose: meshes, camera and painter are one pipeline for one picture, and `zee view`
+and the tests use them together through this module (`zee.render.X`).
 """
 
 from __future__ import annotations

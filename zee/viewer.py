@@ -12,6 +12,8 @@ one viser mesh per collision geometry, placed by pinocchio from the measured joi
 turned so that its fingers point up (+z) and its palm faces the initial camera, with the view `zee render`
 picks, and hands stand side by side along x. State arrives at the HAL's rate (500 Hz for hal_dummy); the page is
 updated at most `FRAME_HZ` times a second, and only when the hand moved, so an idle hand costs no traffic.
+
+Over the ~400-line guide on purpose: one page and the one Zenoh participant behind it, sharing its hands' state.
 """
 
 from __future__ import annotations

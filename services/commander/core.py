@@ -5,6 +5,9 @@ One `HandController` per hand keeps the reference of every actuated joint; a goa
 its action sets (the others hold their reference), along a synchronised minimum-jerk trajectory whose
 peak velocity respects each joint's limit. A goal is a list of phases — one for most actions, one per step
 for a timed action — each waiting, moving to its target, and waiting again.
+
+Over the ~400-line guide on purpose: `HandController` is one state machine per hand (plan, move, judge, finish)
+whose steps share its goal and reference; the stepper that moves many hands at once sits beside it.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """A hand's catalog as served: its extracted primitives plus the custom actions of its definitions.
 
 The definition file (`<hand>.actions.yaml` next to the catalog, with the journal of later defines:
-services.extractor.definitions) is the source of truth for custom actions. A new definition is validated
+zee.catalog.definitions) is the source of truth for custom actions. A new definition is validated
 against the primitives and the existing definitions before anything changes; only then is it persisted and the
 catalog extended. A file that does not validate is reported and left untouched. Defining costs the same with 3
 or 3000 definitions: the new one alone is resolved, appended to the journal, and encoded; the catalog's msgpack

@@ -3,6 +3,10 @@
 Pinocchio is loaded with `mimic=False` (its own mimic support fails on leader-after-follower joint order
 and on chains of mimics), and zee applies the couplings itself: every non-fixed joint value is a function
 of the actuated joints, `full = couple(q_actuated)`.
+
+Over the ~400-line guide on purpose: one class, whose construction is one pass over the files (joints,
+couplings, fingers, meshes, collision pairs) with every step reading what the one before built; the parts it
+reads with (XML, SRDF, tree inference, xacro, packages, expressions, limits) are the other `zee.model` modules.
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ class BaseMotion:
 
 class SimHand:
     """A hand on a mocap base in a scene. ``scene_file`` names the file in errors; ``self_collision`` is
-    "tips" or "all" (see :func:`~services.hal_mujoco.build.hand_collisions`)."""
+    "tips" or "all" (see :func:`~zee.physics.build.hand_collisions`)."""
 
     def __init__(self, hand: HandModel, scene: Scene, scene_file: Path | None = None,
                  timestep: float = TIMESTEP, self_collision: str = "tips") -> None:
