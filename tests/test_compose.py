@@ -21,7 +21,8 @@ import pytest
 import yaml
 import zenoh
 
-from zee import bus, cli, credentials
+from zee import bus, credentials
+from zee.cli import parser as cli
 from zee.recorder import recorder_key
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -32,7 +32,8 @@ def wrong_way(roots: dict[str, tuple[str, ...]], tree: Path = ROOT) -> list[str]
     found = []
     for root, forbidden in roots.items():
         for path in sorted((tree / root).rglob("*.py")):
-            module = ".".join(path.relative_to(tree).with_suffix("").parts)
+            parts = path.relative_to(tree).with_suffix("").parts
+            module = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
             for line, name in imported(path, module):
                 if name.split(".")[0] in forbidden:
                     found.append(f"{path.relative_to(tree)}:{line} imports {name}")
@@ -54,4 +55,5 @@ def test_the_check_sees_lazy_relative_and_type_checking_imports(tmp_path: Path) 
         "    importlib.import_module('services.c.service')\n")
     assert wrong_way({"zee": ("services",)}, tmp_path) == [
         "zee/sub/lazy.py:3 imports services.a", "zee/sub/lazy.py:5 imports services.b.service"]
+    # `from .. import keys` in zee/sub/__init__.py is an import of zee (its `keys`)
     assert wrong_way({"zee": ("zee",)}, tmp_path) == ["zee/sub/__init__.py:1 imports zee"]
