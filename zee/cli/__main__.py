@@ -4,4 +4,5 @@ import sys
 
 from zee.cli.parser import main
 
-sys.exit(main())
+if __name__ == "__main__":  # imported (pkgutil walks, docs tools), it runs nothing
+    sys.exit(main())
