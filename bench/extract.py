@@ -13,7 +13,7 @@ same way, model load and xacro expansion included, without the baseline; target:
 Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
 *_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine); cpus, loadavg_start and
 loadavg_end say how busy the machine was; contact_resolution_m is the tip resolution pinch contacts are
-bisected to (services/extractor/pinch.py).
+bisected to (zee/extraction/pinch.py).
 Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
 """
 
@@ -36,10 +36,10 @@ sys.path.insert(0, str(ROOT))
 
 from bench._load import MachineLoad  # noqa: E402
 from schemas import MultiPinchTight, PinchLoose, PinchTight  # noqa: E402
-from services.extractor.extract import extract  # noqa: E402
-from services.extractor.pinch import CONTACT_RESOLUTION  # noqa: E402
+from zee.extraction.extract import extract  # noqa: E402
+from zee.extraction.pinch import CONTACT_RESOLUTION  # noqa: E402
 from zee.hands import bundled  # noqa: E402
-from zee.model import HandModel  # noqa: E402
+from zee.model.hand import HandModel  # noqa: E402
 
 sys.path.insert(0, str(ROOT / "tests"))
 from wildhands import FILES as WILD_HANDS  # noqa: E402  (the wild hands as issue #12 names them: one table)

@@ -1,4 +1,4 @@
-"""Package lookups (zee.packages): one answer per lookup and one read per package.xml within an index."""
+"""Package lookups (zee.model.packages): one answer per lookup and one read per package.xml within an index."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from zee import packages as packages_module
-from zee.packages import PackageIndex
+from zee.model import packages as packages_module
+from zee.model.packages import PackageIndex
 
 
 def package(directory: Path, name: str) -> Path:

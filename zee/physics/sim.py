@@ -15,9 +15,9 @@ import pinocchio as pin
 
 from schemas.messages import BlockedBy
 from schemas.sim import ObjectState, Scene
-from services.hal_mujoco.build import TIMESTEP, HandIndex, build_hand, hand_collisions, index_hand, rpy_quat
-from services.hal_mujoco.scene import SceneError, add_world
-from zee.model import HandModel
+from zee.model.hand import HandModel
+from zee.physics.build import TIMESTEP, HandIndex, build_hand, hand_collisions, index_hand, rpy_quat
+from zee.physics.scene import SceneError, add_world
 
 MOVED_WITH_HAND_M = 0.01  # an object whose offset from the hand changed less than this moved with it
 INSIDE_DEPTH_M = 1e-4  # penetration at the open pose that makes a scene refuse an object
@@ -38,7 +38,7 @@ class BaseMotion:
 
 class SimHand:
     """A hand on a mocap base in a scene. ``scene_file`` names the file in errors; ``self_collision`` is
-    "tips" or "all" (see :func:`~services.hal_mujoco.build.hand_collisions`)."""
+    "tips" or "all" (see :func:`~zee.physics.build.hand_collisions`)."""
 
     def __init__(self, hand: HandModel, scene: Scene, scene_file: Path | None = None,
                  timestep: float = TIMESTEP, self_collision: str = "tips") -> None:

@@ -1,7 +1,7 @@
 """A hand's catalog as served: its extracted primitives plus the custom actions of its definitions.
 
 The definition file (`<hand>.actions.yaml` next to the catalog, with the journal of later defines:
-services.extractor.definitions) is the source of truth for custom actions. A new definition is validated
+zee.catalog.definitions) is the source of truth for custom actions. A new definition is validated
 against the primitives and the existing definitions before anything changes; only then is it persisted and the
 catalog extended. A file that does not validate is reported and left untouched. Defining costs the same with 3
 or 3000 definitions: the new one alone is resolved, appended to the journal, and encoded; the catalog's msgpack
@@ -20,7 +20,8 @@ import msgspec
 from schemas import ActionCatalog, AnyAction, HandInfo
 from schemas.custom import Definition
 from schemas.messages import MSGPACK_ENCODER, ErrorCode
-from services.extractor.definitions import (
+from zee.catalog.actions import Resolver, definition_of
+from zee.catalog.definitions import (
     DefinitionStore,
     definition_yaml,
     definitions_path,
@@ -28,10 +29,9 @@ from services.extractor.definitions import (
     read_definitions,
     write_definitions,
 )
-from zee.actions import Resolver, definition_of
-from zee.catalog_io import CatalogFileError
+from zee.catalog.files import CatalogFileError
 from zee.errors import LimitExceeded, RpcError
-from zee.limits import DEFINITIONS
+from zee.model.limits import DEFINITIONS
 
 __all__ = ["EncodedCatalog", "HandActions", "definition_yaml", "definitions_path", "definitions_text",
            "read_definitions", "write_definitions"]
