@@ -50,8 +50,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from schemas.messages import HandState, JointSetpoint  # noqa: E402
-from services.hal_heri import xbot2_wire as w  # noqa: E402
-from services.hal_heri.xbot2_client import Endpoints, XBot2Client  # noqa: E402
+from services.hal_heri import xbot2 as w  # noqa: E402
+from services.hal_heri.xbot2.client import XBot2Client  # noqa: E402
+from services.hal_heri.xbot2.endpoints import Endpoints  # noqa: E402
+from services.hal_heri.xbot2.heri_ii import HERI_MOTOR_STIFFNESS  # noqa: E402
 from zee import bus  # noqa: E402
 
 RATE_HZ = 1000.0
@@ -81,7 +83,7 @@ def raw_loop(endpoints: Endpoints, seconds: float) -> dict[str, Any]:
     client.wait_for_state_stream(5.0)
     ids = [client.joint_index(m) for m in MOTORS]
     rows = np.zeros((4, 5))
-    rows[:, 3] = 1.9815
+    rows[:, 3] = HERI_MOTOR_STIFFNESS
     period = round(1e9 / RATE_HZ)
     starts: list[int] = []
     sent: list[tuple[float, int]] = []

@@ -16,7 +16,8 @@ import zenoh
 from conftest import eventually
 
 from schemas.messages import ErrorCode, ErrorReply, GoalAccepted, GraspGoal
-from services.hal_heri.xbot2_wire import ServiceTimeoutError, ShortBufferError, decode_state
+from services.hal_heri.xbot2.errors import ServiceTimeoutError, ShortBufferError
+from services.hal_heri.xbot2.state import decode_state
 from zee import bus, exitcodes
 from zee.errors import HandDescriptionError, LimitExceeded, RpcError, Unreachable, ZeeError
 from zee.expr import ExpressionError, compile_expression

@@ -40,9 +40,13 @@ from schemas.messages import (
     JointSetpoint,
     decode,
 )
-from services.hal_heri import xbot2_wire as w
-from services.hal_heri.hal import HERI_MOTOR_STIFFNESS, HeriConfig, HeriFault, HeriHal
-from services.hal_heri.xbot2_client import Endpoints, XBot2Client
+from services.hal_heri import xbot2 as w
+from services.hal_heri.config import HeriConfig
+from services.hal_heri.faults import HeriFault
+from services.hal_heri.hal import HeriHal
+from services.hal_heri.xbot2.client import XBot2Client
+from services.hal_heri.xbot2.endpoints import Endpoints
+from services.hal_heri.xbot2.heri_ii import HERI_MOTOR_STIFFNESS
 from zee import bus
 from zee.hal import HalRunner, Reference
 from zee.model import HandModel

@@ -23,9 +23,10 @@ import numpy as np
 import pytest
 import zmq
 
-from services.hal_heri import xbot2_wire as w
-from services.hal_heri.urdf_joints import xbot2_joint_order
-from services.hal_heri.xbot2_client import Endpoints, XBot2Client
+from services.hal_heri import xbot2 as w
+from services.hal_heri.xbot2.client import XBot2Client
+from services.hal_heri.xbot2.endpoints import Endpoints
+from services.hal_heri.xbot2.urdf_joints import xbot2_joint_order
 
 pytestmark = pytest.mark.timeout(60)
 

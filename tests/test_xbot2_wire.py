@@ -16,7 +16,7 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.hal_heri import xbot2_wire as w
+from services.hal_heri import xbot2 as w
 
 pytestmark = pytest.mark.timeout(60)
 

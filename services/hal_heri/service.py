@@ -33,9 +33,11 @@ from zee.errors import ZeeError
 from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
 from zee.handinput import HandOptions
 
-from .hal import HERI_MOTOR_STIFFNESS, HeriConfig, HeriHal
-from .xbot2_client import Endpoints
-from .xbot2_wire import DEFAULT_IPC_PATHS, DEFAULT_TCP_PORTS, ControlMode
+from .config import HeriConfig
+from .hal import HeriHal
+from .xbot2.command import ControlMode
+from .xbot2.endpoints import DEFAULT_IPC_PATHS, DEFAULT_TCP_PORTS, Endpoints
+from .xbot2.heri_ii import HERI_MOTOR_STIFFNESS
 
 log = logging.getLogger("zee.hal_heri")
 

@@ -12,85 +12,31 @@ import math
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Final, Literal, Self
+from typing import Any, Final, Self
 
 import numpy as np
 import numpy.typing as npt
 import zmq
 
-from .xbot2_wire import (
-    DEFAULT_IPC_PATHS,
-    DEFAULT_TCP_PORTS,
-    PVESD_COLS,
-    CommandMessage,
-    ControlMode,
-    HealthData,
+from .command import PVESD_COLS, CommandMessage, ControlMode, encode_command
+from .endpoints import Endpoints
+from .errors import (
     InvalidFieldError,
     InvalidJointIdError,
     ServiceTimeoutError,
-    ServiceType,
-    StateMessage,
     StateTimeoutError,
     UnknownServiceError,
     XBot2ProtocolError,
-    decode_reply,
-    decode_state,
-    encode_command,
-    encode_request,
-    joint_index_map,
-    parse_health,
-    parse_name_list,
-    parse_text,
-    reply_data,
 )
+from .health import HealthData, parse_health
+from .layout import SEQ_MASK
+from .services import ServiceType, decode_reply, encode_request, parse_name_list, parse_text, reply_data
+from .state import StateMessage, decode_state, joint_index_map
 
 DEFAULT_SERVICE_TIMEOUT_S: Final = 5.0  # pyxbot default (§2.1)
 DEFAULT_HEALTH_TIMEOUT_S: Final = 1.0  # pyxbot uses 1 s for health
 _AGE_WINDOW: Final = 200  # §4.2: sliding minimum over 200 samples
-
-
-@dataclass(frozen=True)
-class Endpoints:
-    """Connect addresses of the three channels."""
-
-    state: str
-    command: str
-    service: str
-
-    @classmethod
-    def tcp(
-        cls,
-        remote_ip: str = "localhost",
-        *,
-        state_port: int = DEFAULT_TCP_PORTS["state"],
-        cmd_port: int = DEFAULT_TCP_PORTS["cmd"],
-        service_port: int = DEFAULT_TCP_PORTS["service"],
-    ) -> Endpoints:
-        return cls(
-            f"tcp://{remote_ip}:{state_port}",
-            f"tcp://{remote_ip}:{cmd_port}",
-            f"tcp://{remote_ip}:{service_port}",
-        )
-
-    @classmethod
-    def ipc(
-        cls,
-        state_path: str | os.PathLike[str] = DEFAULT_IPC_PATHS["state"],
-        cmd_path: str | os.PathLike[str] = DEFAULT_IPC_PATHS["cmd"],
-        service_path: str | os.PathLike[str] = DEFAULT_IPC_PATHS["service"],
-    ) -> Endpoints:
-        return cls(f"ipc://{os.fspath(state_path)}", f"ipc://{os.fspath(cmd_path)}", f"ipc://{os.fspath(service_path)}")
-
-    @classmethod
-    def from_protocol(cls, protocol: Literal["tcp", "ipc"] = "ipc", **kwargs: Any) -> Endpoints:
-        """Like pyxbot's constructor: ``protocol`` picks which keyword set applies (default ipc)."""
-        if protocol == "tcp":
-            return cls.tcp(**kwargs)
-        if protocol == "ipc":
-            return cls.ipc(**kwargs)
-        raise InvalidFieldError(f"protocol must be 'tcp' or 'ipc', got {protocol!r}")
 
 
 class XBot2Client:
@@ -291,7 +237,7 @@ class XBot2Client:
             if remaining <= 0:
                 raise StateTimeoutError(f"state seq did not advance by {min_seq_delta} within {timeout_s:g} s")
             state = self.wait_state(remaining)
-            if ((state.seq - first.seq) & 0xFFFFFFFF) >= min_seq_delta:
+            if ((state.seq - first.seq) & SEQ_MASK) >= min_seq_delta:
                 return state
 
     def state_age_s(self) -> float | None:
@@ -332,7 +278,7 @@ class XBot2Client:
         )
         pub.send(encode_command(msg))
         seq = self._seq
-        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        self._seq = (self._seq + 1) & SEQ_MASK
         return seq
 
     def send_positions(
