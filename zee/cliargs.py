@@ -181,7 +181,7 @@ def open_client_session(args: argparse.Namespace) -> Iterator[zenoh.Session]:
 
     with ExitStack() as stack:
         try:
-            if session_config_from_args(args) is not None or bus._uses_session_env(os.environ):
+            if session_config_from_args(args) is not None or bus.uses_session_env(os.environ):
                 session = stack.enter_context(open_session_from_args(args))
             else:
                 seed = bus.loopback(embedded_port(args))
