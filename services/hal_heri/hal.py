@@ -1,5 +1,8 @@
 """HAL of the HERI II hand through the XBot2 ZeroMQ API (``zmq_io``).
 
+(About 430 lines: one class, the loop-thread half of the HAL, whose ``sense`` and ``move`` share the state
+of one link. Its config, faults, joint map, supervisor thread and feedback checks are modules of their own.)
+
 Spec: ``shared/docs/xbot2-zmq-protocol.md`` (sections cited as §n). :class:`HeriHal` implements the two
 methods of :class:`zee.hal.Hal`; the base does Zenoh, the loop, clamping and the watchdog.
 

@@ -35,9 +35,8 @@ from zee.errors import ZeeError
 log = logging.getLogger("zee.bus")
 
 DEFAULT_PORT = 7447  # Zenoh's well-known port: the embedded seed peer listens here
-# Zenoh's 10 s default lease hides a hung HAL for 10 s. Measured with bench/lease.py (2 cores, busy
-# processes beside it, load 14-18, 4 min each): 1 s lost a live HAL's token 3 times, 1.5 s never, and
-# still notices a frozen process within 1.46 s (a killed one in < 0.7 s: its sockets close).
+# Zenoh's 10 s default lease hides a hung HAL for 10 s; 1 s loses live ones on a busy host (bench/lease.py,
+# figures in deploy/README.md, "Choosing the lease").
 DEFAULT_LEASE_MS = 1500
 LOCALHOST = "127.0.0.1"
 

@@ -57,8 +57,8 @@ class KeyCache:
 
     Zenoh 1.10 matches the key of each incoming sample against every subscription and queryable
     of the session unless the key is declared on the receiving side, where its routes are then
-    cached: for a stream of small samples that matching is most of the receive cost (measured:
-    7.0 µs a sample undeclared, 1.6 µs declared, 64 streams at 500 Hz). At most ``limit`` keys
+    cached: for a stream of small samples that matching is most of the receive cost (figures:
+    ``docs/bus.md``). At most ``limit`` keys
     are declared, so a flood of made-up keys cannot grow it without bound. Safe from any thread.
     """
 
