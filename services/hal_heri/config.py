@@ -9,6 +9,7 @@ from typing import Literal
 from .xbot2.command import ControlMode
 from .xbot2.endpoints import Endpoints
 from .xbot2.heri_ii import HERI_MOTOR_STIFFNESS
+from .xbot2.state import STALE_STATE_AGE_S
 
 
 @dataclass(frozen=True)
@@ -20,7 +21,7 @@ class HeriConfig:
     damping: float = 0.0  # Nm·s/rad; 0 is what the emulator (and a resting hand) reports
     ctrl_mode: int = int(ControlMode.POS_IMPEDANCE)  # position + stiffness + damping (§5.3)
     stale_cycles: int = 25  # HAL cycles without a new state before xbot2_stale (50 ms at 500 Hz)
-    stale_age_s: float = 0.1  # estimated state age above which it is stale (pyxbot warns at 0.1 s, §7.4)
+    stale_age_s: float = STALE_STATE_AGE_S  # estimated state age above which it is stale (as pyxbot, §7.4)
     lost_after_s: float = 0.5  # no valid state this long → xbot2_lost and reconnect; < the 1 s timeout
     health_period_s: float = 1.0
     service_timeout_s: float = 1.0  # per service call (pyxbot: 5 s; shorter so reconnects are quick)

@@ -26,6 +26,7 @@ from .faults import HeriFault, fault_code_of
 from .link import Link, MissingJoints, map_joints
 from .xbot2.client import XBot2Client
 from .xbot2.errors import ServiceTimeoutError, XBot2ProtocolError
+from .xbot2.state import STALE_STATE_AGE_S
 
 log = logging.getLogger("zee.hal_heri")
 
@@ -178,7 +179,7 @@ class Supervisor:
                 )
             if not (h.zmq_io_state_ok and h.zmq_io_state == "Running"):
                 faults.append(Fault(code=HeriFault.UNHEALTHY, message=f"zmq_io state is {h.zmq_io_state!r}"))
-            elif not 0.0 <= h.state_last_publish_age_s <= max(self.config.stale_age_s, 0.1):
+            elif not 0.0 <= h.state_last_publish_age_s <= max(self.config.stale_age_s, STALE_STATE_AGE_S):
                 faults.append(
                     Fault(code=HeriFault.UNHEALTHY, message=f"state last published {h.state_last_publish_age_s} s ago")
                 )

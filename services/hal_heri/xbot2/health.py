@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from typing import Any, Final
 
 from .errors import ServiceReplyError
+from .state import STALE_STATE_AGE_S
 
 
 @dataclass(frozen=True)
@@ -28,7 +29,7 @@ class HealthData:
     cmd_last_recv_age_s: float | None = None
     cmd_timeout_active: bool | None = None
 
-    def is_healthy(self, max_state_age_s: float = 0.1) -> bool:
+    def is_healthy(self, max_state_age_s: float = STALE_STATE_AGE_S) -> bool:
         """The predicate recommended in §6.2 (a missing reply must be counted as unhealthy too)."""
         return (
             self.zmq_io_state_ok

@@ -32,6 +32,8 @@ JOINT_STATE_COLS: Final = 12
 IMU_STATE_COLS: Final = 10
 JOINT_ROW_SIZE: Final = 8 * JOINT_STATE_COLS  # 96
 IMU_ROW_SIZE: Final = 8 * IMU_STATE_COLS  # 80
+# pyxbot calls a state stale when its estimated age (§4.2: from stamp differences) exceeds this (§7.4), s.
+STALE_STATE_AGE_S: Final = 0.1
 
 # Column names exactly as the spec's pyxbot property names (§4.4).
 JOINT_STATE_COLUMNS: Final[tuple[str, ...]] = (
