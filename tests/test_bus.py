@@ -103,7 +103,8 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest
             sub.undeclare()
         # The next process takes the free port and the joiners reconnect to it.
         new_seed = stack.enter_context(bus.open_session(embedded_port=port))
-        assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=5.0)
+        # Joiners retry a lost endpoint with Zenoh's back-off (1 s doubling to 4 s): two periods and a handshake.
+        assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=12.0)
 
 
 @pytest.mark.process
@@ -369,10 +370,19 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
     decode = bus.msgpack_decoder(HandState).decode
     counter = b.declare_subscriber("zee/*/state", lambda s: arrived.append(decode(s.payload.to_bytes()).seq))
     try:
-        assert eventually(lambda: (pubs[0].put(HandState("h0", 0, 1, ["j"], [0.0]), flush=True),
-                                   sub.drain(lambda m, _s: None))[1] > 0)
-        time.sleep(0.05)
-        sub.drain(lambda m, _s: None)  # probes still in flight
+        probes = 0
+
+        def probe() -> bool:
+            nonlocal probes
+            pubs[0].put(HandState("h0", 0, 1, ["j"], [0.0]), flush=True)
+            probes += 1
+            return sub.drain(lambda m, _s: None) > 0
+
+        assert eventually(probe)
+        # Every probe counted means every probe is in `sub` too: drained here, none is left in flight to be
+        # counted with the states below.
+        assert eventually(lambda: arrived.count(0) >= probes, timeout=20), (probes, arrived)
+        sub.drain(lambda m, _s: None)
         for seq in range(1, 6):  # a loop that fell behind: five states of each hand waiting
             for k, pub in enumerate(pubs):
                 pub.put(HandState(f"h{k}", seq, 1, ["j"], [float(seq)]), flush=True)
