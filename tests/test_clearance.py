@@ -1,4 +1,4 @@
-"""Clearance certificates (services/extractor/clearance.py) never claim more room than there is.
+"""Clearance certificates (zee/extraction/clearance.py) never claim more room than there is.
 
 Distances are measured here with a fresh Pinocchio placement and coal's own distance on the exact shapes
 (mesh–mesh for meshes), not with the search code; poses are random within the limits, near and far from the
@@ -13,8 +13,8 @@ import pinocchio as pin
 import pytest
 from conftest import load_hand
 
-from services.extractor.clearance import Clearance
-from zee.model import HandModel
+from zee.extraction.clearance import Clearance
+from zee.model.hand import HandModel
 
 # Primitives on revolute joints, prismatic jaws, a linear mimic, meshes.
 HANDS = ["bundled:five_finger", "bundled:parallel_gripper", "two_finger_mimic", "robotiq_2f_140"]

@@ -12,6 +12,8 @@ one viser mesh per collision geometry, placed by pinocchio from the measured joi
 turned so that its fingers point up (+z) and its palm faces the initial camera, with the view `zee render`
 picks, and hands stand side by side along x. State arrives at the HAL's rate (500 Hz for hal_dummy); the page is
 updated at most `FRAME_HZ` times a second, and only when the hand moved, so an idle hand costs no traffic.
+
+Over the ~400-line guide on purpose: one page and the one Zenoh participant behind it, sharing its hands' state.
 """
 
 from __future__ import annotations
@@ -35,8 +37,8 @@ from zee import bus
 from zee.cliargs import add_session_arguments, open_session_from_args
 from zee.errors import ZeeError
 from zee.exitcodes import run_command
-from zee.handinput import HandOptions
 from zee.keys import CATALOG, MODEL, STATE
+from zee.model.handinput import HandOptions
 from zee.render import HandPoser, choose_view, kind_of
 
 # viser, pinocchio, the hand model and the client are imported where they are used, so that listing `view`
@@ -45,9 +47,9 @@ if TYPE_CHECKING:
     import viser
 
     from schemas.catalog import AnyAction
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
     from zee.client import HandClient
-    from zee.model import HandModel
+    from zee.model.hand import HandModel
 
 log = logging.getLogger("zee.viewer")
 
@@ -454,7 +456,7 @@ class Viewer:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    from services.extractor.service import HandSource
+    from zee.catalog.source import HandSource
 
     sources = [HandSource.parse(text) for text in args.hand]
     if len({s.hand for s in sources}) != len(sources):

@@ -1,0 +1,196 @@
+"""Signed fingertip–fingertip distance and its gradient w.r.t. the actuated joints.
+
+coal gives the signed distance, the witness points and the normal; Pinocchio gives the point Jacobians.
+The gradient is `n · (J(p2) − J(p1))` mapped through the mimic coupling, so a search can slide the tips
+towards each other instead of sampling. Searches use convex hulls of mesh tips (smooth, with a real
+penetration depth, about 50× faster than mesh–mesh); final poses are checked on the exact geometry.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from itertools import combinations
+
+import coal
+import numpy as np
+import pinocchio as pin
+
+from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
+from zee.extraction.clearance import SLACK
+from zee.model.hand import HandModel
+
+
+@dataclass(frozen=True)
+class Witness:
+    distance: float  # signed: negative when the tips overlap
+    point1: np.ndarray  # on the first finger's tip, world frame
+    point2: np.ndarray
+    normal: np.ndarray  # from tip 1 towards tip 2
+    joint1: int  # Pinocchio joints carrying the two witness geometries
+    joint2: int
+
+
+def convex(geometry: coal.CollisionGeometry) -> coal.CollisionGeometry:
+    """The shape itself, or the convex hull of a mesh (built once, kept on the mesh)."""
+    if not isinstance(geometry, coal.BVHModelBase):
+        return geometry
+    if geometry.convex is None:
+        geometry.buildConvexHull(True, "Qt")
+    return geometry.convex
+
+
+def _skew(r: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+
+
+class TipGeometry:
+    """Fingertip shapes of one hand, posed at a configuration by `set_configuration`."""
+
+    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE) -> None:
+        self.hand = hand
+        self.exact = exact
+        self.tolerance = tolerance
+        self.data = hand.model.createData()
+        self.geom_data = pin.GeometryData(hand.geom)
+        self._V = hand.velocity_matrix()
+        self.shapes: dict[str, list[tuple[int, coal.CollisionGeometry]]] = {}
+        for finger in hand.fingers:
+            self.shapes[finger.name] = [(i, self._shape(i)) for i in finger.geometries]
+        self._request = coal.DistanceRequest()
+        self._request.enable_signed_distance = True
+        # Keep enable_contact on: coal 3.0.3 box–box collide misses overlaps of a few mm without it.
+        self._collision_request = coal.CollisionRequest()
+        self._collision_request.security_margin = tolerance
+        self.queries = 0
+        self._q_act = np.zeros(len(hand.actuated))
+        self._clamp = True
+        self._transforms: dict[int, coal.Transform3s] = {}
+        # Joint values of the current configuration, for clearance certificates (None outside the limits).
+        self.full: np.ndarray | None = None
+        self.generation = 0  # counts configurations, so that what depends on one can be kept for it
+
+    def _shape(self, index: int) -> coal.CollisionGeometry:
+        geometry = self.hand.geom.geometryObjects[index].geometry
+        return geometry if self.exact else convex(geometry)
+
+    def set_configuration(self, q_act: np.ndarray, clamp: bool = True, jacobians: bool = False) -> None:
+        self._q_act, self._clamp = q_act, clamp
+        full = self.hand.full_positions(q_act, clamp)
+        self.full = full if clamp else None
+        q = self.hand.pin_configuration(full)
+        if jacobians:
+            pin.computeJointJacobians(self.hand.model, self.data, q)
+        else:
+            pin.forwardKinematics(self.hand.model, self.data, q)
+        pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
+        self._transforms = {}
+        self.generation += 1
+
+    def transform(self, index: int) -> coal.Transform3s:
+        """coal placement of geometry `index` at the current configuration (made once per configuration)."""
+        transform = self._transforms.get(index)
+        if transform is None:
+            placement = self.geom_data.oMg[index]
+            transform = self._transforms[index] = coal.Transform3s(placement.rotation, placement.translation)
+        return transform
+
+    def witness(self, i: int, shape1: coal.CollisionGeometry, j: int, shape2: coal.CollisionGeometry) -> Witness:
+        """Signed distance of geometry i (as shape1) and geometry j (as shape2) at the current configuration."""
+        result = coal.DistanceResult()
+        coal.distance(shape1, self.transform(i), shape2, self.transform(j), self._request, result)
+        self.queries += 1
+        objects = self.hand.geom.geometryObjects
+        p1, p2 = np.array(result.getNearestPoint1()), np.array(result.getNearestPoint2())
+        gap = p2 - p1
+        length = float(np.linalg.norm(gap))
+        # Mesh–mesh results carry no normal; for separated shapes the witness line is the normal.
+        normal = gap / length if result.min_distance > 0 and length > 1e-12 else np.array(result.normal)
+        return Witness(float(result.min_distance), p1, p2, normal, objects[i].parentJoint, objects[j].parentJoint)
+
+    def signed_distance(self, i: int, shape1: coal.CollisionGeometry, j: int, shape2: coal.CollisionGeometry) -> float:
+        """`witness(...).distance` alone: the same coal query without building the witness."""
+        result = coal.DistanceResult()
+        coal.distance(shape1, self.transform(i), shape2, self.transform(j), self._request, result)
+        self.queries += 1
+        return float(result.min_distance)
+
+    def distance(self, finger1: str, finger2: str) -> Witness:
+        """Smallest signed distance between any shape of tip 1 and any shape of tip 2."""
+        best: Witness | None = None
+        for i, shape1 in self.shapes[finger1]:
+            for j, shape2 in self.shapes[finger2]:
+                witness = self.witness(i, shape1, j, shape2)
+                if best is None or witness.distance < best.distance:
+                    best = witness
+        assert best is not None, "fingers without tip geometry are filtered out before any distance query"
+        return best
+
+    def lower_bound(self, finger1: str, finger2: str) -> float:
+        """A lower bound of `distance(finger1, finger2)`: mesh tips measured by their hulls, which contain them
+        (a hull–hull distance costs a hundredth of a mesh–mesh one)."""
+        best = math.inf
+        for i, shape1 in self.shapes[finger1]:
+            for j, shape2 in self.shapes[finger2]:
+                best = min(best, self.signed_distance(i, convex(shape1), j, convex(shape2)))
+        return best
+
+    def far_partners(self, fingers: tuple[str, ...], enough: float) -> list[Witness]:
+        """For each finger whose nearest partner among `fingers` is farther than `enough`, the witness of that
+        partner (the first pair in combination order on a tie).
+
+        Witnesses are built only for those, and exact mesh tips are measured only where their hulls could be
+        nearer than the nearest pair found: a pair whose hull distance exceeds that (by more than coal's
+        precision) cannot be the nearest."""
+        pairs = list(combinations(fingers, 2))
+        bounds = {p: self.lower_bound(*p) for p in pairs}  # the distances themselves on hulls
+        measured: dict[tuple[str, str], Witness] = {}
+
+        def value(p: tuple[str, str]) -> float:
+            if not self.exact:
+                return bounds[p]
+            if p not in measured:
+                measured[p] = self.distance(*p)
+            return measured[p].distance
+
+        far: list[Witness] = []
+        for f in fingers:
+            best: tuple[float, int, tuple[str, str]] | None = None
+            for k, p in sorted(enumerate(p for p in pairs if f in p), key=lambda kp: bounds[kp[1]]):
+                if best is not None and (best[0] <= enough or bounds[p] > max(best[0], 0.0) + SLACK):
+                    break
+                if best is None or (value(p), k) < best[:2]:
+                    best = (value(p), k, p)
+            assert best is not None
+            if best[0] > enough:
+                far.append(measured[best[2]] if best[2] in measured else self.distance(*best[2]))
+        return far
+
+    def touching(self, finger1: str, finger2: str) -> bool:
+        """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).
+        Mesh tips are first tested as convex hulls, which contain them: hulls apart means meshes apart."""
+        request = self._collision_request
+        for i, shape1 in self.shapes[finger1]:
+            for j, shape2 in self.shapes[finger2]:
+                tf1, tf2 = self.transform(i), self.transform(j)
+                hull1, hull2 = convex(shape1), convex(shape2)
+                if hull1 is not shape1 or hull2 is not shape2:
+                    self.queries += 1
+                    if not coal.collide(hull1, tf1, hull2, tf2, request, coal.CollisionResult()):
+                        continue
+                self.queries += 1
+                if coal.collide(shape1, tf1, shape2, tf2, request, coal.CollisionResult()):
+                    return True
+        return False
+
+    def gradient(self, witness: Witness) -> np.ndarray:
+        """d(distance)/d(q_act) at the configuration last set with `jacobians=True`."""
+        model, data = self.hand.model, self.data
+
+        def point_jacobian(joint: int, point: np.ndarray) -> np.ndarray:
+            J = pin.getJointJacobian(model, data, joint, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).reshape(6, model.nv)
+            return J[:3] - _skew(point - data.oMi[joint].translation) @ J[3:]
+
+        relative = point_jacobian(witness.joint2, witness.point2) - point_jacobian(witness.joint1, witness.point1)
+        dv = witness.normal @ relative
+        return (dv @ self._V) @ self.hand.coupling_jacobian(self._q_act, self._clamp)
