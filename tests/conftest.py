@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -91,10 +92,12 @@ def hand_source(hand_id: str, name: str) -> str:
 @contextmanager
 def dummy_stack(hands: dict[str, str], log_dir: Path | None = None) -> Iterator[Stack]:
     """Extractor, commander and a hal_dummy for each hand (hand id -> corpus or ``bundled:`` name), each its
-    own process on a free port, every hand ready."""
-    with Stack(bus.free_port(), log_dir=log_dir) as stack:
+    own process on a free port, every hand ready. The extractor reads the run's cached catalogs
+    (:func:`seeded_catalogs`), as it would its own from an earlier start."""
+    with tempfile.TemporaryDirectory(prefix="zee-catalogs-") as catalogs, \
+            Stack(bus.free_port(), log_dir=log_dir) as stack:
         sources = [hand_source(h, name) for h, name in hands.items()]
-        stack.extractor(*sources)
+        stack.extractor(*sources, catalogs=seeded_catalogs(Path(catalogs), hands))
         stack.commander()
         for source in sources:
             stack.hal_dummy(source)
