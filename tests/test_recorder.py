@@ -969,39 +969,32 @@ def test_against_dummy_resends_the_recorded_goals_and_compares_their_results(
     assert all(r["matches"] for k, r in enumerate(rows) if k not in (0, 2)), rows
 
 
-# Replays per run of the verdict test, two at a time. The acceptance count is 10 (`ZEE_REPLAY_RUNS=10 python -m
-# pytest tests/test_recorder.py -k run_after_run`). The default run makes 4: each replay is a fresh private stack
-# (three processes) replaying the same 5 s of goals, and two replays at a time keep the host busier than ten in a
-# row would, which is what the verdict has to survive; the other 6 cost 40 s of the suite for the same code path.
+# Replays of the verdict test. The acceptance count is 10 (`ZEE_REPLAY_RUNS=10 python -m pytest
+# tests/test_recorder.py -k run_after_run`); the default run makes 4: each replay is a fresh private stack (three
+# processes, an extraction) replaying the same 5 s of goals, and the other 6 cost 40 s of the suite for the same
+# code path. (Two at a time are no faster: 10 took 73 s so against 61 s in a row, the CPU is what they wait on.)
 REPLAY_RUNS = int(os.environ.get("ZEE_REPLAY_RUNS", "4"))
 
 
 @pytest.mark.process
 @pytest.mark.timeout(900)
 def test_against_dummy_gives_the_same_verdict_run_after_run(goals_log: Path) -> None:
-    """The same log, replayed REPLAY_RUNS times, two replays at once on a host busy with other work: every run
-    gives each goal its recorded status, and the goals stopped by an event (preempted, cancelled) stop where the
-    recorded ones did, run after run. A goal stopped by its deadline is stopped by the commander's clock, so
-    where it stops still depends on how fast the dummy moved meanwhile: its error is printed, not judged here."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    def replay_once(_run: int) -> GoalReplay | str:
+    """The same log, replayed REPLAY_RUNS times on a host busy with other work: every run gives each goal its
+    recorded status, and the goals stopped by an event (preempted, cancelled) stop where the recorded ones did,
+    run after run. A goal stopped by its deadline is stopped by the commander's clock, so where it stops still
+    depends on how fast the dummy moved meanwhile: its error is printed, not judged here."""
+    runs, no_stack = [], []
+    for _ in range(REPLAY_RUNS):
         try:
             r = replay_against_dummy([goals_log], GOAL_HAND, "five_finger")
         except LogError as e:  # the private stack did not come up (its commander, not the replay)
-            return str(e)
+            no_stack.append(str(e))
+            continue
         assert isinstance(r, GoalReplay)
-        return r
-
-    runs, no_stack = [], []
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        for r in pool.map(replay_once, range(REPLAY_RUNS)):
-            if isinstance(r, str):
-                no_stack.append(r)
-            elif all(c.replayed_status is None for c in r.goals):  # not one goal accepted: the stack was not ready
-                no_stack.append("; ".join(c.note for c in r.goals))
-            else:
-                runs.append([(c.recorded_status, c.replayed_status, c.max_position_error) for c in r.goals])
+        if all(c.replayed_status is None for c in r.goals):  # not one goal accepted: the stack was not ready
+            no_stack.append("; ".join(c.note for c in r.goals))
+            continue
+        runs.append([(c.recorded_status, c.replayed_status, c.max_position_error) for c in r.goals])
     print("runs (recorded, replayed, |dq|):", runs, "stacks that did not come up:", no_stack)
     assert len(runs) >= REPLAY_RUNS * 4 // 5, no_stack  # 8 of 10, 3 of 4
     for goals in runs:
