@@ -10,16 +10,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import threading
 import time
 from collections import deque
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a display; must precede `import mujoco`
-
-import mujoco
 import numpy as np
 import zenoh
 
@@ -109,8 +105,7 @@ class MujocoHal(Hal):
 
     def snapshot(self, request: SnapshotRequest) -> Snapshot:
         with self._lock:  # render a copy: the loop keeps stepping meanwhile
-            data = mujoco.MjData(self.sim.model)
-            mujoco.mj_copyData(data, self.sim.model, self.sim.data)
+            data = self.sim.copy_data()
         try:
             image = render(self.sim.model, data, request.width, request.height)
         except Exception as exc:  # no GL: EGL/OSMesa missing
@@ -160,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     sim = hal.sim
     if args.render:
         return write_picture(sim, Path(args.render), *args.size)
+    import mujoco  # here, after zee.physics has set MUJOCO_GL (offscreen rendering without a display)
+
     log.info("MuJoCo %s: %s, %d bodies, %d explicit hand contact pairs, %.0f Hz physics, speed %g",
              mujoco.__version__, model.name, sim.model.nbody, sim.model.npair, 1 / sim.timestep, args.speed)
     for fit in sim.fits:

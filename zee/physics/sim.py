@@ -159,6 +159,12 @@ class SimHand:
         self.steps += n
         return n
 
+    def copy_data(self) -> mujoco.MjData:
+        """A copy of the simulation's state, to render while the physics keeps stepping."""
+        data = mujoco.MjData(self.model)
+        mujoco.mj_copyData(data, self.model, self.data)
+        return data
+
     def move_base(self, offset: list[float], duration: float) -> None:
         """Start moving the base by ``offset`` (world frame) over ``duration`` simulated seconds."""
         start = self.base_position()
