@@ -23,7 +23,6 @@ import zenoh
 
 from zee import bus, credentials
 from zee.cli import parser as cli
-from zee.recorder import recorder_key
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE = yaml.safe_load((ROOT / "compose.yaml").read_text())
@@ -231,7 +230,7 @@ def test_health_checks_ask_for_the_service_itself(name: str) -> None:
     program, args = parse_command(test[1:])
     assert program == "zee.fleet" and args.command == "health"
     if name == "recorder":
-        assert args.query == recorder_key(bus.KeySpace(), "status")
+        assert args.query == bus.KeySpace().recorder("status")
         return
     if name.startswith("hal-"):
         _, hal_args = parse_command(service["command"])

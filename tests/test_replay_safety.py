@@ -20,8 +20,12 @@ import zenoh
 from conftest import dummy_stack
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
-from zee import bus, logtools
+from zee import bus
 from zee.client import HandClient
+from zee.log.goals import recorded_goals
+from zee.log.info import log_info
+from zee.log.reader import decode, iter_log
+from zee.log.replay import REPLAY_PREFIX
 
 pytestmark = [pytest.mark.process, pytest.mark.timeout(240)]
 
@@ -40,7 +44,7 @@ def record_demo(log: Path, tmp: Path) -> list[str]:
                 result = client.grasp(goal, timeout=20)
                 assert result is not None
         time.sleep(0.5)
-    goals = logtools.recorded_goals([log], HAND)
+    goals = recorded_goals([log], HAND)
     assert len(goals) == 2 and all(g.request for g in goals)
     return [g.goal_id for g in goals]
 
@@ -81,7 +85,7 @@ class Watch:
             session.declare_subscriber(keys.catalog, count("catalogs")),
             session.declare_subscriber(keys.model, count("models")),
             session.declare_subscriber(f"{keys.base}/goal/**", on_goal),
-            session.declare_subscriber(f"{logtools.REPLAY_PREFIX}/**", count("replayed")),
+            session.declare_subscriber(f"{REPLAY_PREFIX}/**", count("replayed")),
         ]
 
     def close(self) -> None:
@@ -126,15 +130,15 @@ def test_replay_of_a_demo_log_leaves_a_running_stack_alone(tmp_path: Path) -> No
     assert "refused" in refused.stderr and SPACE.hand(HAND).alive("hal") in refused.stderr, refused.stderr
     # Nothing of the log on the live keys, from either run.
     assert after == before and watch.catalogs == 0 and watch.models == 0
-    recorded_names = {tuple(logtools.decode(m).names)
-                      for m in logtools.iter_log([log], topics={SPACE.hand(HAND).state})}
+    recorded_names = {tuple(decode(m).names)
+                      for m in iter_log([log], topics={SPACE.hand(HAND).state})}
     [names] = watch.state_names  # the gripper's joints only, never the recorded five_finger's
     assert names not in recorded_names and len(watch.state_seqs) > 200
     assert watch.state_seqs == sorted(watch.state_seqs)
     assert not any(g in key for key in watch.goal_keys for g in recorded_ids), watch.goal_keys
     assert live_goal is not None and live_goal.status in (GoalStatus.SUCCEEDED, GoalStatus.HOLDING_OBJECT)
-    info = logtools.log_info([live_log])
+    info = log_info([live_log])
     state = info.channels[SPACE.hand(HAND).state]
-    assert state.restarts == 0 and not any(t.startswith(logtools.REPLAY_PREFIX) for t in info.channels)
-    live_names = {tuple(logtools.decode(m).names) for m in logtools.iter_log([live_log], topics={state.topic})}
+    assert state.restarts == 0 and not any(t.startswith(REPLAY_PREFIX) for t in info.channels)
+    live_names = {tuple(decode(m).names) for m in iter_log([live_log], topics={state.topic})}
     assert live_names == {names}

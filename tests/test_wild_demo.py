@@ -12,7 +12,8 @@ from wildhands import ROOT, wild_extraction, wild_files, wild_model
 
 from zee import bus
 from zee.catalog.files import write_catalog
-from zee.logtools import decode, iter_log, recorded_setpoints
+from zee.log.goals import recorded_setpoints
+from zee.log.reader import decode, iter_log
 
 pytestmark = pytest.mark.process
 

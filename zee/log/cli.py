@@ -236,7 +236,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:  # type: ignor
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m zee.logtools ...`` (the shim keeps that path): the same commands as ``zee record|replay|log``."""
+    """``python -m zee.logtools ...`` (an entry module): the same commands as ``zee record|replay|log``."""
     parser = argparse.ArgumentParser(prog="zee")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     add_commands(sub)
