@@ -18,14 +18,17 @@ clamping, watchdog, sequencing, in :mod:`zee.halcore`) so it can be tested, and 
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 import threading
 import time
 from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -35,6 +38,7 @@ import zenoh
 
 from schemas.messages import Fault, FaultCode, HalInfo, JointSetpoint
 from zee import bus
+from zee.cliargs import embedded_port, session_config_from_args
 from zee.halcore import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, BadHal, HalCore, JointLimit, Reference, Sensed
 from zee.keys import HAL_INFO
 from zee.lifecycle import AlreadyServed, claim
@@ -146,6 +150,18 @@ class Hal(ABC):
     def serve(self, config: Mapping[str, Any] | zenoh.Config | None = None, space: bus.KeySpace | None = None) -> int:
         """Run this HAL in the calling (main) thread until SIGINT/SIGTERM; returns an exit code."""
         return HalRunner(self, config=config, space=space).serve()
+
+
+def serve_from_args(hal: Hal, args: argparse.Namespace, extra_stats: Callable[[], dict[str, Any]] | None = None) -> int:
+    """A HAL service's main after its HAL is built: serve ``hal`` with the session options and ``--standby`` of
+    :func:`zee.cliargs.add_service_arguments`; with a ``--stats`` option set, print the loop statistics (and
+    ``extra_stats()``) as one JSON line on exit. Returns the exit code."""
+    runner = HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
+                       embedded_port=embedded_port(args))
+    code = runner.serve(standby=args.standby)
+    if getattr(args, "stats", False):
+        print(json.dumps({**dataclasses.asdict(runner.stats()), **(extra_stats() if extra_stats else {})}), flush=True)
+    return code
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,9 @@ import time
 from collections.abc import Sequence
 
 from services.hal_dummy.sim import DummyHand, VirtualObject
-from zee import bus
-from zee.cliargs import add_service_arguments, embedded_port, positive, session_config_from_args
+from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
+from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, serve_from_args
 from zee.model.hand import HandModel
 from zee.model.handinput import HandOptions
 
@@ -83,8 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ZeeError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    return HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
-                     embedded_port=embedded_port(args)).serve(standby=args.standby)
+    return serve_from_args(hal, args)
 
 
 if __name__ == "__main__":

@@ -12,8 +12,6 @@ comes from the environment (``ZEE_CONNECT``, ``ZEE_LISTEN``, ``ZEE_MODE``, ``ZEE
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import logging
 import os
 import sys
@@ -23,14 +21,12 @@ from pathlib import Path
 from zee import bus
 from zee.cliargs import (
     add_service_arguments,
-    embedded_port,
     integer_between,
     non_negative,
     positive,
-    session_config_from_args,
 )
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
+from zee.hal import DEFAULT_WATCHDOG_S, serve_from_args
 from zee.model.handinput import HandOptions
 
 from .config import HeriConfig
@@ -147,12 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ZeeError, OSError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    runner = HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
-                       embedded_port=embedded_port(args))
-    code = runner.serve(standby=args.standby)
-    if args.stats:
-        print(json.dumps(dataclasses.asdict(runner.stats())), flush=True)
-    return code
+    return serve_from_args(hal, args)
 
 
 if __name__ == "__main__":

@@ -22,9 +22,9 @@ import zenoh
 from schemas.messages import ErrorCode
 from schemas.sim import BaseMove, Scene, SimStatus, Snapshot, SnapshotRequest, StatusRequest
 from zee import bus
-from zee.cliargs import positive
+from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
+from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, serve_from_args
 from zee.model.hand import HandModel
 from zee.model.handinput import HandOptions
 from zee.physics.picture import png_bytes, render, write_picture
@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--self-collision", choices=["tips", "all"], default="tips",
                         help="hand-hand contacts: between fingertips only (default, as hal_dummy) or every link pair")
     HandOptions.add_arguments(parser)
+    add_service_arguments(parser)
     return parser
 
 
@@ -163,8 +164,7 @@ def main(argv: list[str] | None = None) -> int:
         if not fit.exact:
             log.info("coupling %s <- %s fitted by a quartic: max error %.4f over the leader's range",
                      fit.follower, fit.leader, fit.error)
-    runner = HalRunner(hal, space=bus.KeySpace.from_env())
-    code = runner.serve()
+    code = serve_from_args(hal, args)
     log.info("real-time factor %.3f over the last second, %d late cycles", hal.real_time_factor(), hal.overruns)
     return code
 

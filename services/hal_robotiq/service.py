@@ -13,18 +13,15 @@ Zenoh session comes from the session options every service takes (``--connect``,
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import logging
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from zee import bus
-from zee.cliargs import add_service_arguments, embedded_port, positive, session_config_from_args
+from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_WATCHDOG_S, HalRunner
+from zee.hal import DEFAULT_WATCHDOG_S, serve_from_args
 from zee.model.handinput import HandOptions
 
 from .emulator import _tcp_address
@@ -97,13 +94,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ZeeError, OSError, ValueError) as exc:
         log.error("%s", exc)
         return 2
-    runner = HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
-                       embedded_port=embedded_port(args))
-    code = runner.serve(standby=args.standby)
-    if args.stats:
-        print(json.dumps({**dataclasses.asdict(runner.stats()), "modbus_cycles": hal.cycles,
-                          "modbus_writes": hal.writes, "reconnects": hal.reconnects, "errors": hal.errors}), flush=True)
-    return code
+    return serve_from_args(hal, args, lambda: {"modbus_cycles": hal.cycles, "modbus_writes": hal.writes,
+                                               "reconnects": hal.reconnects, "errors": hal.errors})
 
 
 if __name__ == "__main__":
