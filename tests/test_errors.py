@@ -34,10 +34,10 @@ CORES = [
     "zee.extraction.extract",
     "zee.extraction.custom",
     "services.commander.core",
+    "services.hal_heri.xbot2",  # the XBot2 wire codec: sockets only in its client and emulator
 ]
 
 
-@pytest.mark.process
 @pytest.mark.process  # a fresh interpreter for each
 @pytest.mark.parametrize("module", CORES)
 def test_cores_import_without_zenoh(module: str) -> None:
