@@ -10,25 +10,21 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import threading
 import time
 from collections import deque
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a display; must precede `import mujoco`
-
-import mujoco
 import numpy as np
 import zenoh
 
 from schemas.messages import ErrorCode
 from schemas.sim import BaseMove, Scene, SimStatus, Snapshot, SnapshotRequest, StatusRequest
 from zee import bus
-from zee.cliargs import positive
+from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_RATE_HZ, Hal, HalRunner, JointLimit, Reference, Sensed
+from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, serve_from_args
 from zee.model.hand import HandModel
 from zee.model.handinput import HandOptions
 from zee.physics.picture import png_bytes, render, write_picture
@@ -109,8 +105,7 @@ class MujocoHal(Hal):
 
     def snapshot(self, request: SnapshotRequest) -> Snapshot:
         with self._lock:  # render a copy: the loop keeps stepping meanwhile
-            data = mujoco.MjData(self.sim.model)
-            mujoco.mj_copyData(data, self.sim.model, self.sim.data)
+            data = self.sim.copy_data()
         try:
             image = render(self.sim.model, data, request.width, request.height)
         except Exception as exc:  # no GL: EGL/OSMesa missing
@@ -144,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--self-collision", choices=["tips", "all"], default="tips",
                         help="hand-hand contacts: between fingertips only (default, as hal_dummy) or every link pair")
     HandOptions.add_arguments(parser)
+    add_service_arguments(parser)
     return parser
 
 
@@ -160,14 +156,15 @@ def main(argv: list[str] | None = None) -> int:
     sim = hal.sim
     if args.render:
         return write_picture(sim, Path(args.render), *args.size)
+    import mujoco  # here, after zee.physics has set MUJOCO_GL (offscreen rendering without a display)
+
     log.info("MuJoCo %s: %s, %d bodies, %d explicit hand contact pairs, %.0f Hz physics, speed %g",
              mujoco.__version__, model.name, sim.model.nbody, sim.model.npair, 1 / sim.timestep, args.speed)
     for fit in sim.fits:
         if not fit.exact:
             log.info("coupling %s <- %s fitted by a quartic: max error %.4f over the leader's range",
                      fit.follower, fit.leader, fit.error)
-    runner = HalRunner(hal, space=bus.KeySpace.from_env())
-    code = runner.serve()
+    code = serve_from_args(hal, args)
     log.info("real-time factor %.3f over the last second, %d late cycles", hal.real_time_factor(), hal.overruns)
     return code
 
