@@ -36,34 +36,48 @@ def demo(name: str, tmp_path: Path, *extra: str) -> subprocess.CompletedProcess[
 
 # The Robotiq one also takes a xacro argument, which the demo passes on to every service it starts.
 DEMOS = {"allegro": [], "shadow": [], "robotiq_2f85": ["--xacro-arg", "com_port:=/dev/null"]}  # the longest first
+PANDA_TEST = "test_demo_never_streams_nor_moves_the_panda_arm"
+
+
+def selected(request: pytest.FixtureRequest) -> list[str]:
+    """The demos the selected tests of this module check, the longest first."""
+    items = [item for item in request.session.items if item.module is request.module]
+    names = [name for name in DEMOS if any(getattr(item, "callspec", None) is not None
+                                           and item.callspec.params.get("name") == name for item in items)]
+    return names + ["panda"] * any(item.name == PANDA_TEST for item in items)
 
 
 @pytest.fixture(scope="module")
-def demos(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Future]]:
+def demos(request: pytest.FixtureRequest,
+          tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, tuple[Future, Path]]]:
     """The demos the selected tests check, two at a time from the first of them on (each demo is its own stack
     on its own port, its goals paced by the hand's velocity limits, not by the CPU): each test waits for its
-    own. The Allegro's alone takes ~50 s (no velocity limits in its URDF: 1 rad/s for every joint)."""
-    wanted = [name for name in DEMOS if any(getattr(item, "callspec", None) is not None and item.module is
-                                            request.module and item.callspec.params.get("name") == name
-                                            for item in request.session.items)]
+    own (name -> its run, its directory). The Allegro's alone takes ~50 s (no velocity limits in its URDF:
+    1 rad/s for every joint); the others run meanwhile."""
+    wanted = selected(request)
     for name in wanted:
         wild_extraction(name)  # here, not in two threads at once (a session's cache, shared by other tests)
     with ThreadPoolExecutor(2) as pool:
-        yield {name: pool.submit(demo, name, tmp_path_factory.mktemp(name), "--no-record", *DEMOS[name])
-               for name in wanted}
+        runs = {}
+        for name in wanted:
+            directory = tmp_path_factory.mktemp(name)
+            extra = ["--record", str(directory / "panda.mcap")] if name == "panda" else ["--no-record", *DEMOS[name]]
+            runs[name] = (pool.submit(demo, name, directory, *extra), directory)
+        yield runs
 
 
 @pytest.mark.parametrize("name", sorted(DEMOS))
-def test_demo_runs_every_goal(name: str, demos: dict[str, Future]) -> None:
-    run = demos[name].result()
+def test_demo_runs_every_goal(name: str, demos: dict[str, tuple[Future, Path]]) -> None:
+    run = demos[name][0].result()
     assert run.returncode == 0, run.stdout + run.stderr[-4000:]
     assert f"zee demo on {HANDS[name]}" in run.stdout
     assert "succeeded" in run.stdout
 
 
-def test_demo_never_streams_nor_moves_the_panda_arm(tmp_path: Path) -> None:
-    log = tmp_path / "panda.mcap"
-    run = demo("panda", tmp_path, "--record", str(log))
+def test_demo_never_streams_nor_moves_the_panda_arm(demos: dict[str, tuple[Future, Path]]) -> None:
+    future, directory = demos["panda"]
+    log = directory / "panda.mcap"
+    run = future.result()
     assert run.returncode == 0, run.stdout + run.stderr[-4000:]
     arm = set(wild_model("panda").outside)
     setpoints = recorded_setpoints([log], "panda")
