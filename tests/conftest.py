@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -91,10 +92,12 @@ def hand_source(hand_id: str, name: str) -> str:
 @contextmanager
 def dummy_stack(hands: dict[str, str], log_dir: Path | None = None) -> Iterator[Stack]:
     """Extractor, commander and a hal_dummy for each hand (hand id -> corpus or ``bundled:`` name), each its
-    own process on a free port, every hand ready."""
-    with Stack(bus.free_port(), log_dir=log_dir) as stack:
+    own process on a free port, every hand ready. The extractor reads the run's cached catalogs
+    (:func:`seeded_catalogs`), as it would its own from an earlier start."""
+    with tempfile.TemporaryDirectory(prefix="zee-catalogs-") as catalogs, \
+            Stack(bus.free_port(), log_dir=log_dir) as stack:
         sources = [hand_source(h, name) for h, name in hands.items()]
-        stack.extractor(*sources)
+        stack.extractor(*sources, catalogs=seeded_catalogs(Path(catalogs), hands))
         stack.commander()
         for source in sources:
             stack.hal_dummy(source)
@@ -135,6 +138,16 @@ def zee_config_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     """The embedded mesh's credentials live in a directory of the test run, never in ~/.config/zee;
     every process a test starts inherits it."""
     yield from _session_env(tmp_path_factory, "zee-config", credentials.ENV_CONFIG_DIR)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def compiled_once(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """The processes a test starts compile zee's modules once for the whole run, into a cache of the run
+    (never beside the sources): with PYTHONDONTWRITEBYTECODE set, as in this project's Dockerfile, every one of
+    the run's `python -m ...` processes compiled every module it imports again (0.05-0.2 s of CPU each)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.delenv("PYTHONDONTWRITEBYTECODE", raising=False)
+        yield from _session_env(tmp_path_factory, "pycache", "PYTHONPYCACHEPREFIX")
 
 
 @pytest.fixture(scope="session", autouse=True)
