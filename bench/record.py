@@ -1,5 +1,7 @@
 """Recorder benchmark: sustained messages/s recorded with zero loss, and what recording costs the control path.
 
+(About 480 lines: a benchmark that runs as one script, its child roles included.)
+
 Every party is its own OS process on loopback (explicit tcp/127.0.0.1 endpoints, no scouting), as in a
 deployment: the recorder (``python -m zee.recorder record``), Python publishers of HandState (16 joints with
 position, velocity, effort, 580 B msgpack, noisy values like a real sensor), and a subscriber standing in for a

@@ -1,5 +1,8 @@
 """The HAL base: a hand driver writes ``sense()`` and ``move()``, this module does the rest.
 
+(About 450 lines: the HAL base as one piece: `Hal`, the runner that serves it and the service main's tail;
+the loop's pure checks are `zee.halcore`.)
+
 Writing a HAL::
 
     class MyHal(Hal):

@@ -1,5 +1,8 @@
 """The commander service: grasp goals in, set-point streams out, for every hand on the key space.
 
+(About 660 lines: one class, whose discovery, control loop and goal RPCs share the hand slots and their
+locking; what can be pure is `core.py` and `journal.py`.)
+
 It learns hands from the extractor's latched `model` + `catalog`, follows HAL presence by liveliness, and
 runs one `HandController` per hand. One control thread steps every hand at its HAL's rate (learnt from
 ``<hand>/hal/info``), on a shared time grid and in a fixed order: each hand's set-points leave at a steady
