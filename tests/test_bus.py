@@ -93,12 +93,14 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest
             b = stack.enter_context(bus.open_session(embedded_port=port))  # joiners
             c = stack.enter_context(bus.open_session(embedded_port=port))
             # Gossip turns the star (b -> seed <- c) into a full mesh.
-            assert eventually(lambda: len(b.info.peers_zid()) == 2 and len(c.info.peers_zid()) == 2)
+            # Margins for a loaded host (a whole suite under two CPU hogs once took over 3 s to re-route): the test
+            # is about the mesh healing, not how fast.
+            assert eventually(lambda: len(b.info.peers_zid()) == 2 and len(c.info.peers_zid()) == 2, timeout=10.0)
         # The seed is gone; b and c still talk over their direct link.
         got: list[bytes] = []
         sub = c.declare_subscriber("t/mesh", lambda smp: got.append(smp.payload.to_bytes()))
         try:
-            assert eventually(lambda: (b.put("t/mesh", b"x"), bool(got))[1])
+            assert eventually(lambda: (b.put("t/mesh", b"x"), bool(got))[1], timeout=10.0)
         finally:
             sub.undeclare()
         # The next process takes the free port and the joiners reconnect to it.
