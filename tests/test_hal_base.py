@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import itertools
+import json
 import math
 import os
 import signal
@@ -25,7 +27,7 @@ from metronome import Metronome
 
 from schemas.messages import Fault, FaultCode, HalInfo, HandState, JointSetpoint, encode
 from zee import bus
-from zee.hal import Hal, HalCore, HalRunner, JointLimit, Reference, Sensed, hal_info_key
+from zee.hal import DEFAULT_RATE_HZ, Hal, HalCore, HalRunner, JointLimit, LoopStats, Reference, Sensed, hal_info_key
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -243,13 +245,19 @@ def runner(hal: FollowerHal, port: int, client: Client) -> Iterator[HalRunner]:
 
 
 @pytest.mark.process
-def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunner, client: Client) -> None:
-    assert hal.opened
-    start_seq = client.last().seq
-    with Metronome(hal.rate_hz, 2.0) as bare:
-        time.sleep(2.0)  # the window
-        pace = bare.pace()
-    states = client.since(start_seq)
+def test_state_stream_is_sequenced_and_at_rate(port: int, client: Client) -> None:
+    # The HAL loop in a process of its own, as every HAL service runs: in this test process it shares the GIL
+    # with the client's decoding, and under CPU hogs a preempted GIL holder cost it 1.5 ms of p50 jitter while
+    # a bare loop in its own process kept 4 us.
+    with HalProcess(port, HAND) as proc:
+        assert eventually(lambda: len(client.states) > 10), "no state arrived"
+        start_seq = client.last().seq
+        with Metronome(DEFAULT_RATE_HZ, 2.0) as bare:
+            time.sleep(2.0)  # the window
+            pace = bare.pace()
+        states = client.since(start_seq)
+        st = proc.stop()
+    assert proc.lines[:2] == ["START", "OPENED"] and proc.lines[-3] == "CLOSED", proc.lines
     seqs = [s.seq for s in states]
     # In order, never twice. A gap is a state the publisher dropped rather than block its loop (DROP congestion
     # control: a busy receiver costs samples, never the HAL's timing); the rate assertions below bound them.
@@ -257,7 +265,6 @@ def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunn
     span_s = (states[-1].stamp_ns - states[0].stamp_ns) / 1e9
     rate = (len(states) - 1) / span_s
     assert all(s.hand == HAND and s.names == ["j1", "j2"] and not s.faults for s in states)
-    st = runner.stats()
     print(
         f"state rate received {rate:.1f} Hz; loop {st.rate_hz:.1f} Hz, period jitter p50 {st.jitter_p50_us:.0f} us "
         f"p99 {st.jitter_p99_us:.0f} us max {st.jitter_max_us:.0f} us, work p99 {st.work_p99_us:.0f} us, "
@@ -273,8 +280,6 @@ def test_state_stream_is_sequenced_and_at_rate(hal: FollowerHal, runner: HalRunn
     # Sleep-based, on two shared cores: no worse than a bare loop of the same schedule in the same window.
     assert st.jitter_p50_us < max(250, 3 * pace.jitter_p50_us)
     assert st.jitter_p99_us < max(5000, 3 * pace.jitter_p99_us)
-    runner.stop()
-    assert hal.closed
 
 
 @pytest.mark.process
@@ -390,36 +395,67 @@ def test_hal_info_tells_kind_rate_joints_and_its_session(hal: FollowerHal, runne
 
 HAL_PROCESS = textwrap.dedent(
     """
-    import sys
+    import dataclasses, json, sys
     from zee import bus
-    from zee.hal import Hal, JointLimit, Sensed
+    from zee.hal import Hal, HalRunner, JointLimit, Sensed
 
-    class Still(Hal):
+    class Follower(Hal):  # joints reach the reference by the next cycle
+        def open(self):
+            self.q = [0.0 for _ in self.joints]
+            print("OPENED", flush=True)
+
+        def close(self):
+            print("CLOSED", flush=True)
+
         def sense(self):
-            return Sensed(position=[0.0])
+            return Sensed(position=list(self.q))
 
         def move(self, ref):
-            pass
+            self.q = ref.position.tolist()
 
+    port, hand, joints = int(sys.argv[1]), sys.argv[2], json.loads(sys.argv[3])
+    runner = HalRunner(Follower(hand, [JointLimit(**j) for j in joints]),
+                       config=bus.peer_config(connect=[bus.loopback(port)]))
     print("START", flush=True)
-    Still("proc-hand", [JointLimit("j", -1.0, 1.0)]).serve(bus.peer_config(connect=[bus.loopback(int(sys.argv[1]))]))
+    code = runner.serve()
+    print(json.dumps(dataclasses.asdict(runner.stats())), flush=True)
     print("EXITED", flush=True)
+    sys.exit(code)
     """
 )
 
 
+class HalProcess:
+    """A follower HAL of ``JOINTS`` served by a process of its own until :meth:`stop` (SIGTERM)."""
+
+    def __init__(self, port: int, hand: str) -> None:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("ZEE_")}
+        env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
+        joints = json.dumps([dataclasses.asdict(j) for j in JOINTS])
+        self.proc = subprocess.Popen([sys.executable, "-c", HAL_PROCESS, str(port), hand, joints],
+                                     stdout=subprocess.PIPE, text=True, env=env)
+        self.lines: list[str] = []
+
+    def __enter__(self) -> HalProcess:
+        return self
+
+    def stop(self) -> LoopStats:
+        """SIGTERM, then the process's loop statistics; it must exit 0 promptly (no hang: its session closed)."""
+        self.proc.send_signal(signal.SIGTERM)
+        out, _ = self.proc.communicate(timeout=10.0)
+        assert self.proc.returncode == 0, out
+        self.lines = out.splitlines()
+        return LoopStats(**json.loads(self.lines[-2]))
+
+    def __exit__(self, *_exc: object) -> None:
+        self.proc.kill()
+        self.proc.wait(5)
+
+
 @pytest.mark.process
 def test_hal_process_serves_until_sigterm_and_exits_cleanly(port: int, client: Client) -> None:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ZEE_")}
-    env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1])
-    proc = subprocess.Popen([sys.executable, "-c", HAL_PROCESS, str(port)], stdout=subprocess.PIPE, text=True, env=env)
-    try:
-        with bus.PresenceWatcher(client.session, bus.KeySpace()) as watch:
-            assert watch.wait("proc-hand", timeout=10.0)
-            proc.send_signal(signal.SIGTERM)
-            assert proc.wait(5.0) == 0  # no hang at exit: the session was closed
-            assert watch.wait("proc-hand", alive=False, timeout=2.0)
-        assert proc.stdout is not None and proc.stdout.read().split() == ["START", "EXITED"]
-    finally:
-        proc.kill()
-        proc.wait(5)
+    with HalProcess(port, "proc-hand") as proc, bus.PresenceWatcher(client.session, bus.KeySpace()) as watch:
+        assert watch.wait("proc-hand", timeout=10.0)
+        proc.stop()
+        assert watch.wait("proc-hand", alive=False, timeout=2.0)
+    assert proc.lines[0] == "START" and proc.lines[-1] == "EXITED"

@@ -179,9 +179,11 @@ def test_deadline(stack: Stack, client: HandClient) -> None:
 def test_setpoints_stream_at_each_hals_own_rate(stack: Stack) -> None:
     """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 250 Hz here).
 
-    What a loaded machine lets a 500 Hz loop reach is measured in the same window: the HAL's own state stream
-    (a loop of the same kind in another process). The commander keeps pace with each HAL, and never goes
-    faster than its rate: ticked at the other hand's rate, one of the two would fail."""
+    Never faster than a HAL's rate, and for the 500 Hz hand faster than the other hand's 250 Hz could give:
+    ticked at the other hand's rate, one of the two would fail. What a loaded machine lets such a loop reach is
+    measured in the same window, the HAL's own state stream (a loop of the same kind in another process): the
+    commander keeps pace with it within a margin that holds under CPU hogs (three hogs: the commander's loop, a
+    process with more work per tick, reached 293 Hz while the HAL's reached 437)."""
     assert stack.session is not None
     keys = {h: bus.KeySpace().hand(h) for h in (HAND, GRIPPER)}
     times: dict[tuple[str, str], list[int]] = {(h, k): [] for h in keys for k in ("setpoint", "state")}
@@ -200,7 +202,8 @@ def test_setpoints_stream_at_each_hals_own_rate(stack: Stack) -> None:
     for hand, nominal in ((HAND, 500.0), (GRIPPER, GRIPPER_HZ)):
         setpoints, states = rate(times[hand, "setpoint"]), rate(times[hand, "state"])
         assert setpoints <= nominal * 1.1, (hand, setpoints)
-        assert setpoints >= min(nominal, states) * 0.8, (hand, setpoints, states)
+        assert setpoints >= min(nominal, states) * 0.5, (hand, setpoints, states)
+    assert rate(times[HAND, "setpoint"]) > GRIPPER_HZ * 1.1
 
 
 def test_pinch_on_a_virtual_object_holds_it(stack: Stack) -> None:
