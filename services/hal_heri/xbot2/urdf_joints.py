@@ -4,6 +4,10 @@ XBot2 lists joints by a depth-first pre-order walk from the root link, visiting 
 joints alphabetically (urdfdom keeps joints in a name-sorted map) and skipping fixed joints. The
 emulator uses this to build its joint list the way a real server would; clients must still ask
 ``joint_names`` rather than rely on it.
+
+Not :mod:`zee.model`'s reader, on purpose: this is the server's side of the protocol (urdfdom's reading of
+the URDF the server serves: no meshes to resolve, no SRDF, lenient where urdfdom is), and an emulator that
+shared the client's parser would hide the client's parsing bugs instead of meeting them.
 """
 
 from __future__ import annotations
