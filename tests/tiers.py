@@ -4,6 +4,11 @@ An unmarked test is in the fast tier: pure, no processes, no Zenoh sessions, no 
 ``slow`` tests are pure but expensive (the big hands' extractions); ``process`` tests start processes, open
 Zenoh sessions or wait on the clock, and run last. ``python -m pytest -q`` runs all three in that order;
 ``-m "not slow and not process"`` runs the fast tier alone.
+
+The suite runs on as many pytest-xdist workers as the machine has cores (``-n auto`` in pyproject.toml; ``-n 0``
+for one process): most of the process tier waits on clocks, goals paced by joint velocities and other processes,
+so one core alone sits idle a third of the time. A worker takes one file's tests of one tier at a time, in the
+tiers' order: the fast tier is dealt out first, and a module's stack or cache serves all of its tests.
 """
 
 from __future__ import annotations
@@ -25,6 +30,8 @@ def tier(item: pytest.Item) -> int:
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=tier)  # stable: within a tier, the files' order
+    for item in items:  # pytest-xdist's unit of work (--dist loadgroup): one file's tests of one tier
+        item.add_marker(pytest.mark.xdist_group(f"{(('fast', *TIERS))[tier(item)]}:{item.path.name}"))
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
