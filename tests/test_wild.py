@@ -153,6 +153,7 @@ def test_allegro_without_srdf_four_fingers_and_thumb_pinches() -> None:
 # -------------------------------------------------------------------------------------------- zee srdf
 
 
+@pytest.mark.timeout(600)  # pure CPU: two Shadow extractions took over 120 s on two cores under 4 busy processes
 @pytest.mark.parametrize("name", tiered(["panda_no_srdf", "robotiq_2f85", "allegro", "shadow"]))
 def test_written_srdf_gives_a_byte_identical_catalog(name: str, tmp_path: Path) -> None:
     urdf, _ = wild_files(name)

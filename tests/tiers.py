@@ -5,17 +5,20 @@ An unmarked test is in the fast tier: pure, no processes, no Zenoh sessions, no 
 Zenoh sessions or wait on the clock, and run last. ``python -m pytest -q`` runs all three in that order;
 ``-m "not slow and not process"`` runs the fast tier alone.
 
-The suite runs on as many pytest-xdist workers as the machine has cores (``-n auto`` in pyproject.toml; ``-n 0``
-for one process): most of the process tier waits on clocks, goals paced by joint velocities and other processes,
-so one core alone sits idle a third of the time. A worker takes one file's tests of one tier at a time, in the
-tiers' order: the fast tier is dealt out first, and a module's stack or cache serves all of its tests.
+The suite runs on one pytest-xdist worker per core idle when it starts (``-n auto`` in pyproject.toml; ``-n 0`` for
+one process): most of the process tier waits on clocks, goals paced by joint velocities and other processes, so
+one process leaves a quiet machine's second core idle a third of the time; on a busy machine a second worker
+would only double the load the timing tests run under. A worker takes one file's tests of one tier at a time, in
+the tiers' order: the fast tier is dealt out first, and a module's stack or cache serves all of its tests.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
 import time
 from collections.abc import Callable, Generator
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -26,6 +29,28 @@ TIERS = ("slow", "process")  # after the fast (unmarked) tier, in this order
 def tier(item: pytest.Item) -> int:
     """0 for the fast tier, else 1 + the index of the last tier the test is marked with."""
     return max((i + 1 for i, name in enumerate(TIERS) if item.get_closest_marker(name)), default=0)
+
+
+def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
+    """``-n auto``: the cores idle over half a second now, rounded, at least one."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, min(cores, round(cores * idle_fraction(0.5))))
+
+
+def idle_fraction(seconds: float) -> float:
+    """The share of CPU time all cores spent idle (or waiting on I/O) over ``seconds`` (Linux's /proc/stat); 1.0
+    where that cannot be read."""
+    def times() -> list[int]:
+        return [int(t) for t in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+
+    try:
+        before = times()
+        time.sleep(seconds)
+        after = times()
+    except (OSError, ValueError):
+        return 1.0
+    spent = [b - a for a, b in zip(before, after, strict=True)]
+    return (spent[3] + spent[4]) / max(sum(spent), 1)  # idle, iowait
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
