@@ -250,7 +250,7 @@ def test_state_stream_is_sequenced_and_at_rate(port: int, client: Client) -> Non
     # with the client's decoding, and under CPU hogs a preempted GIL holder cost it 1.5 ms of p50 jitter while
     # a bare loop in its own process kept 4 us.
     with HalProcess(port, HAND) as proc:
-        assert eventually(lambda: len(client.states) > 10), "no state arrived"
+        assert eventually(lambda: len(client.states) > 10, timeout=30.0), "no state arrived"  # a process's start
         start_seq = client.last().seq
         with Metronome(DEFAULT_RATE_HZ, 2.0) as bare:
             time.sleep(2.0)  # the window
