@@ -92,7 +92,8 @@ _PURITY = pytest.StashKey[pytest.MonkeyPatch]()
 
 
 def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
-    """Each tier's test count and summed test time, to keep the fast tier's budget (< 60 s) visible."""
+    """Each tier's test count and summed test time, to keep the fast tier's budget (< 60 s) visible, and the
+    number of workers the suite ran on."""
     totals: dict[int, list[float]] = {}
     for reports in terminalreporter.stats.values():
         for report in reports:
@@ -102,8 +103,10 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
                 entry[1] += report.duration
     names = ("fast", *TIERS)
     line = ", ".join(f"{names[t]} {int(n)} tests {s:.1f} s" for t, (n, s) in sorted(totals.items()))
+    workers = terminalreporter.config.getoption("numprocesses", None) or 0  # -n auto resolved: idle cores
+    ran_on = f"{workers} worker{'s' * (workers > 1)}" if workers else "one process"
     if line:
-        terminalreporter.write_line(f"tiers: {line}")
+        terminalreporter.write_line(f"tiers: {line}; {ran_on}")
 
 
 @pytest.hookimpl(wrapper=True)
