@@ -470,7 +470,9 @@ def test_sigint_at_any_moment_of_view_start_up_stops_it(tmp_path: Path) -> None:
                 view.kill()
                 raise AssertionError(f"SIGINT at {moment} s: still running 10 s later; stderr: "
                                      f"{err.read_text()[-2000:]}") from None
-        assert time.monotonic() - sent < GONE_S, f"SIGINT at {moment} s"
+        # Its own exit's work (closing a session, the interpreter's teardown) on a loaded machine: 2.27 s under
+        # two CPU hogs, where the children of `zee up` (GONE_S) only have to be gone.
+        assert time.monotonic() - sent < 2 * GONE_S, f"SIGINT at {moment} s"
         assert code in (0, 130, -signal.SIGINT), err.read_text()[-2000:]
 
 

@@ -505,13 +505,19 @@ class CommanderService:
         slot.results[result.goal_id] = result
         while len(slot.results) > RESULTS_KEPT:
             slot.results.pop(next(iter(slot.results)))
-        key = self.space.hand(slot.hand).goal_result(result.goal_id)
-        payload, encoding = bus.encode_payload(result, self._format(slot, result.goal_id))
+        fmt = self._format(slot, result.goal_id)
         slot.json_goals.discard(result.goal_id)
-        # Above the state and set-point streams: a receiver too slow for those drops their samples (DROP
-        # congestion control), and its result must not go with them.
-        self.session.put(key, payload, encoding=encoding, priority=zenoh.Priority.DATA_HIGH)
+        self._publish_record(self.space.hand(slot.hand).goal_result(result.goal_id), result, fmt)
         log.info("%s: goal %s %s %s", slot.hand, result.goal_id, result.status.value, result.reason)
+
+    def _publish_record(self, key: str, msg: GraspGoal | GoalResult, fmt: bus.WireFormat) -> None:
+        """A goal's request or result: what a log of the goal must hold. Above the state and set-point streams,
+        which a receiver too slow for them loses samples of (DROP congestion control), and never dropped itself
+        (BLOCK: one small sample on a queue of its own priority). Under two CPU hogs a recorder lost a request
+        sent with the defaults, and the replay of its log then lacked that goal."""
+        payload, encoding = bus.encode_payload(msg, fmt)
+        self.session.put(key, payload, encoding=encoding, priority=zenoh.Priority.DATA_HIGH,
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     @staticmethod
     def _format(slot: HandSlot, goal_id: str) -> bus.WireFormat:
@@ -547,9 +553,7 @@ class CommanderService:
             self._emit(slot, tick)
             if slot.controller.goal is accepted:  # (not when it ended at once)
                 self.journal.add(JournalEntry(slot.hand, accepted.goal_id, time.time_ns()))
-        key = self.space.hand(slot.hand).goal_request(accepted.goal_id)
-        payload, encoding = bus.encode_payload(goal, fmt)
-        self.session.put(key, payload, encoding=encoding)
+        self._publish_record(self.space.hand(slot.hand).goal_request(accepted.goal_id), goal, fmt)
         return GoalAccepted(accepted.goal_id)
 
     def _await_first_state(self, slot: HandSlot) -> None:
