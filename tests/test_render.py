@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import os
 import subprocess
 import sys
@@ -13,6 +14,7 @@ import numpy as np
 import pytest
 from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
+from wildhands import wild_model
 
 from tests.handtext import URDF
 from zee import render
@@ -203,3 +205,106 @@ def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> N
             assert viewer.scenes["tiny"].model.actuated == ["l_left_joint"]
         finally:
             viewer.close()
+
+
+# ------------------------------------------------------------------------------------------------ the camera
+
+
+def any_hand(name: str) -> HandModel:
+    return wild_model(name.removeprefix("wild:")) if name.startswith("wild:") else load_hand(name)
+
+
+def frame_positions(hand: HandModel, q_act: np.ndarray, links: list[str]) -> list[np.ndarray]:
+    """Link origins at a pose, from Pinocchio alone."""
+    import pinocchio as pin
+
+    data = hand.model.createData()
+    pin.framesForwardKinematics(hand.model, data, hand.pin_configuration(hand.full_positions(q_act)))
+    return [np.array(data.oMf[hand.model.getFrameId(link)].translation) for link in links]
+
+
+def tip_positions(hand: HandModel, q_act: np.ndarray) -> dict[str, np.ndarray]:
+    """Each finger's fingertip link origin."""
+    return dict(zip([f.name for f in hand.fingers], frame_positions(hand, q_act, [f.fingertip for f in hand.fingers]),
+                    strict=True))
+
+
+def palm_slab_normal(hand: HandModel) -> np.ndarray:
+    """The thinnest axis of the palm link's collision geometry (boxes and meshes) at the open pose, on the side
+    the fingertips go when the hand closes: a reading of the palm that shares nothing with the renderer."""
+    import pinocchio as pin
+
+    data, gdata = hand.model.createData(), pin.GeometryData(hand.geom)
+    pin.updateGeometryPlacements(hand.model, data, hand.geom, gdata,
+                                 hand.pin_configuration(hand.full_positions(hand.open_q)))
+    points = []
+    for g, placement in zip(hand.geom.geometryObjects, gdata.oMg, strict=True):
+        if hand.model.frames[g.parentFrame].name != hand.palm:
+            continue
+        if hasattr(g.geometry, "halfSide"):
+            local = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * g.geometry.halfSide
+        else:
+            local = np.asarray(g.geometry.vertices())
+        points.append(local @ np.array(placement.rotation).T + np.array(placement.translation))
+    stacked = np.concatenate(points)
+    thin = np.linalg.eigh(np.cov((stacked - stacked.mean(axis=0)).T))[1][:, 0]
+    opened, closed = tip_positions(hand, hand.open_q), tip_positions(hand, hand.closed_q)
+    towards = np.mean([closed[f] - opened[f] for f in opened], axis=0)
+    return thin if thin @ towards > 0 else -thin
+
+
+@pytest.mark.parametrize("name", ["bundled:five_finger", "qbhand", "wild:allegro", "wild:shadow"])
+def test_the_camera_looks_at_the_palm_with_the_fingertips_up(name: str) -> None:
+    """Allegro was drawn side-on (its first finger joints spread, and the camera followed the closed pose)."""
+    hand = any_hand(name)
+    view = render.choose_view(hand, render.HandPoser(hand))
+    normal = palm_slab_normal(hand)
+    yaw, pitch = math.radians(render.YAW_DEG), math.radians(render.PITCH_DEG)
+    angle = math.degrees(math.acos(float(view.back @ normal)))
+    assert abs(angle - math.degrees(math.acos(math.cos(yaw) * math.cos(pitch)))) < 12, (name, angle)
+    assert view.seen.startswith("viewed from the palm side")
+    # Fingertips up, not rolled: the picture's horizontal is square to the way the fingers point (the palm link's
+    # origin towards the median fingertip, square to the palm normal), which is up.
+    palm = frame_positions(hand, hand.open_q, [hand.palm])[0]
+    reach = np.median(list(tip_positions(hand, hand.open_q).values()), axis=0) - palm
+    reach -= normal * float(reach @ normal)
+    reach /= np.linalg.norm(reach)
+    assert abs(float(view.right @ reach)) < math.sin(math.radians(12)), name
+    assert float(view.up @ reach) > 0.8, name
+
+
+@pytest.mark.parametrize(("name", "one_side", "other_side"), [
+    ("bundled:parallel_gripper", ["left_jaw"], ["right_jaw"]),
+    ("test_ee", ["finger_1"], ["finger_2", "finger_3"]),
+    ("robotiq_3f", ["finger_middle"], ["finger_1", "finger_2"]),
+    ("wild:robotiq_2f85", ["robotiq_85_left_finger_tip_link"], ["robotiq_85_right_finger_tip_link"]),
+])
+def test_a_gripper_closes_level_in_the_picture(name: str, one_side: list[str], other_side: list[str]) -> None:
+    """Seen across its closing direction, jaws level: test_ee was drawn 40° tilted, robotiq_3f's fingers towards
+    the camera."""
+    hand = any_hand(name)
+    view = render.choose_view(hand, render.HandPoser(hand))
+    tips = tip_positions(hand, hand.open_q)
+    line = np.mean([tips[f] for f in other_side], axis=0) - np.mean([tips[f] for f in one_side], axis=0)
+    line /= np.linalg.norm(line)
+    assert abs(float(view.back @ line)) < 0.3, name  # the jaws move in the picture's plane
+    # Not rolled: up is from the palm towards the middle of the jaws, square to the line between them.
+    middle = 0.5 * (np.mean([tips[f] for f in other_side], axis=0) + np.mean([tips[f] for f in one_side], axis=0))
+    reach = middle - frame_positions(hand, hand.open_q, [hand.palm])[0]
+    reach -= line * float(reach @ line)
+    reach /= np.linalg.norm(reach)
+    assert abs(float(view.right @ reach)) < math.sin(math.radians(3)), name
+    assert float(view.up @ reach) > 0.9, name
+    assert view.seen.startswith("viewed across the closing direction")
+
+
+def test_only_the_hands_own_links_are_drawn() -> None:
+    """Shadow's forearm and wrist and the Panda's arm carry collision geometry, and none of it is drawn."""
+    for name, outside in (("shadow", {"rh_forearm", "rh_wrist"}), ("panda", {f"panda_link{i}" for i in range(8)})):
+        hand = wild_model(name)
+        poser = render.HandPoser(hand)
+        links = [hand.model.frames[g.parentFrame].name for g in hand.geom.geometryObjects]
+        assert outside <= set(links), name
+        drawn = {link for link, mesh in zip(links, poser.meshes, strict=True) if mesh is not None}
+        assert drawn and drawn <= hand.hand_links and not drawn & outside, name
+        assert poser.skipped == [], name  # what is left out on purpose is no "unsupported shape"

@@ -15,14 +15,18 @@ lit from the camera side (two-sided Lambert, since real meshes have inconsistent
 no GPU, display or random source involved, and the figure size, DPI and style are fixed, so the same input
 gives the same PNG bytes.
 
-The viewpoint comes from the hand itself. The approach axis (palm centre to the median fingertip at the open
-pose) points up in the picture. Each finger votes with the direction its tip moves, across that axis, from the
-open pose to the closed bounds; when the votes agree (a hand: the tips curl towards the palm) the camera looks
-at the palm side, turned 35° about the approach axis and raised 20°, so flexion stays visible; when they cancel
-(a gripper: the tips close towards each other) it looks across the closing direction, so the jaws move in the
-picture's plane. Every tile of a sheet uses the same camera and framing (the bounding box of the open pose and
-of every action's pose), so tiles compare at a glance. A single action's image also shows, faintly behind, the
-open pose of the links the action moves.
+The viewpoint comes from the hand itself, at its open pose. Each finger votes with the direction its tip starts
+to move when every joint takes a small step towards closed, less the part along the finger's flexion axis (the
+axis of its revolute joint nearest the tip, as `zee.extraction.roles` defines it), which is what a spread joint
+adds. When the tips start towards each other (pairs of tips closing along the lines between them, on average at
+least 0.4 as head-on as jaws) it is a gripper: the camera looks across its closing direction, so the jaws move in
+the picture's plane, and up is from the palm towards the middle of the tips. Otherwise it is a hand whose tips
+all start towards the palm side: the palm normal is the median of the votes, up is the median direction the
+fingers point (each from its first joint to its tip, squared to the normal; a thumb held out sideways tilts
+neither), and the camera looks at the palm, turned 35° about the up axis and raised 20° towards the fingertips,
+so flexion (which starts along the palm normal) stays visible. Every tile of a sheet uses the same camera and
+framing (the bounding box of the open pose and of every action's pose), so tiles compare at a glance. A single
+action's image also shows, faintly behind, the open pose of the links the action moves.
 
 Over the ~400-line guide on purpose: meshes, camera and painter are one pipeline for one picture, and `zee view`
 and the tests use them together through this module (`zee.render.X`).
@@ -68,6 +72,15 @@ MAX_COLUMNS = 7
 SHEET_BUDGET = 6_000
 SINGLE_BUDGET = 24_000
 MIN_MESH_FACES = 160  # no mesh is decimated below this, so small links keep their shape
+
+# The camera. A tip's first motion is measured over this share of each joint's way from open to closed: small
+# enough to be its direction at the open pose (a finger curling through all its joints bends the direction by
+# about a tenth of a degree), large enough to be far above rounding (~0.1 mm on a real finger).
+CLOSING_STEP = 0.002
+MIN_TIP_MOTION = 1e-7  # metres: a tip that moves less does not vote
+MIN_ACROSS = 0.1  # nor one whose motion is less than this share in its flexion plane (it only spreads)
+CONVERGING = 0.4  # a gripper's tips start towards each other at least this head-on (see _convergence)
+YAW_DEG, PITCH_DEG = 35.0, 20.0  # a hand's camera: turned from the palm normal about the approach axis, raised
 
 # Colours (RGB 0..1): a neutral body, the links the action moves, the involved fingertips, contacts.
 BODY = (0.66, 0.69, 0.74)
@@ -249,8 +262,13 @@ class HandPoser:
         self.meshes = hand_meshes(hand, face_budget)
         self._data = hand.model.createData()
         self._gdata = pin.GeometryData(hand.geom)
+        # The palm's own geometry: what moves with the palm link (a wrist or arm above it may move it).
+        palm_joint = hand.model.frames[hand.model.getFrameId(hand.palm)].parentJoint
+        self.palm_geometries = [i for i, (g, m) in enumerate(zip(hand.geom.geometryObjects, self.meshes, strict=True))
+                                if m is not None and g.parentJoint == palm_joint]
         self.skipped = sorted({type(g.geometry).__name__ for g, m in
-                               zip(hand.geom.geometryObjects, self.meshes, strict=True) if m is None})
+                               zip(hand.geom.geometryObjects, self.meshes, strict=True)
+                               if m is None and hand.model.frames[g.parentFrame].name in hand.hand_links})
 
     def placements(self, q_act: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
         """(rotation, translation) of every collision geometry in the hand's root frame."""
@@ -290,15 +308,16 @@ class View:
     up: np.ndarray
     back: np.ndarray
     light: np.ndarray  # unit vector towards the light
+    seen: str = "viewed from the hand's side"  # how, in words, for a picture's subtitle
 
     @classmethod
-    def from_axes(cls, up: np.ndarray, back: np.ndarray) -> View:
+    def from_axes(cls, up: np.ndarray, back: np.ndarray, seen: str = "viewed from the hand's side") -> View:
         back = back / np.linalg.norm(back)
         up = up - back * float(up @ back)
         up = up / np.linalg.norm(up)
         right = np.cross(up, back)
         light = back + 0.45 * up - 0.35 * right  # over the viewer's left shoulder
-        return cls(right, up, back, light / np.linalg.norm(light))
+        return cls(right, up, back, light / np.linalg.norm(light), seen)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         return points @ np.stack([self.right, self.up], axis=1)
@@ -321,59 +340,138 @@ def _perpendicular(a: np.ndarray) -> np.ndarray:
     return v
 
 
-def choose_view(hand: HandModel, poser: HandPoser) -> View:
-    """A readable camera from the hand's own geometry (see the module docstring)."""
+@dataclass(frozen=True)
+class FingerFrame:
+    """Where a finger starts on the palm and the axis it flexes about, at the open pose (root frame)."""
+
+    base: np.ndarray  # origin of the finger's first joint
+    flexion: np.ndarray | None  # axis of its revolute joint nearest the tip (`zee.extraction.roles`' rule)
+
+
+def finger_frames(hand: HandModel) -> dict[str, FingerFrame]:
+    """Every finger's base and flexion axis at the open pose; fingers of prismatic joints only flex along no axis."""
+    import pinocchio as pin
+
+    model = hand.model
+    data = model.createData()
+    pin.computeJointJacobians(model, data, hand.pin_configuration(hand.full_positions(hand.open_q)))
+    frames: dict[str, FingerFrame] = {}
+    for finger in hand.fingers:
+        if not finger.chain:
+            continue
+        axis = None
+        revolute = [n for n in finger.chain if hand.joint[n].type != "prismatic"]
+        if revolute:
+            joint_id = model.getJointId(revolute[-1])
+            w = pin.getJointJacobian(model, data, joint_id, pin.ReferenceFrame.WORLD)[3:, model.joints[joint_id].idx_v]
+            axis = _unit(np.asarray(w, dtype=float))
+        base = np.array(data.oMi[model.getJointId(finger.chain[0])].translation)
+        frames[finger.name] = FingerFrame(base, axis)
+    return frames
+
+
+@dataclass(frozen=True)
+class HandAxes:
+    """The hand's own directions at the open pose, in its root frame (unit vectors)."""
+
+    approach: np.ndarray  # from the palm towards the fingertips, square to `normal` or `closing`: up in pictures
+    normal: np.ndarray | None  # a hand's palm normal, on the side its fingers close towards
+    closing: np.ndarray | None  # a gripper's closing direction (its tips close towards each other)
+
+
+def hand_axes(hand: HandModel, poser: HandPoser) -> HandAxes | None:
+    """The palm normal (or closing direction) and approach axis from the hand's own kinematics (see the module
+    docstring); None for a hand without drawable geometry."""
     open_world = poser.world(hand.open_q)
-    closed_world = poser.world(hand.closed_q)
-    objects = hand.geom.geometryObjects
-    fixed = [v for v, g in zip(open_world, objects, strict=True) if g.parentJoint == 0]
     whole = _centroid(open_world)
     if whole is None:
-        return View.from_axes(np.array([0.0, 0.0, 1.0]), np.array([1.0, -1.0, 0.5]))
-    palm = _centroid(fixed)
-    tips_open, tips_closed = [], []
+        return None
+    palm = _centroid(open_world[i] for i in poser.palm_geometries)
+    palm = whole if palm is None else palm
+    everything = np.concatenate([v for v in open_world if v is not None])
+    longest = _canonical(np.linalg.svd(everything - everything.mean(axis=0), full_matrices=False)[2][0])
+    # How each tip starts to move when the hand closes: a small step of every joint from open towards closed,
+    # less the part along the finger's flexion axis (a spread joint swings the tip along it: not the palm's side).
+    started = poser.world(hand.open_q + CLOSING_STEP * (hand.closed_q - hand.open_q))
+    frames = finger_frames(hand)
+    tips, pointing, starts, voters = [], [], [], []
     for finger in hand.fingers:
         o = _centroid(open_world[i] for i in finger.geometries)
-        c = _centroid(closed_world[i] for i in finger.geometries)
-        if o is not None and c is not None:
-            tips_open.append(o)
-            tips_closed.append(c)
+        s = _centroid(started[i] for i in finger.geometries)
+        frame = frames.get(finger.name)
+        if o is None or s is None or frame is None:
+            continue
+        tips.append(o)
+        if (along := _unit(o - frame.base)) is not None:
+            pointing.append(along)
+        moved = s - o
+        d = moved if frame.flexion is None else moved - frame.flexion * float(moved @ frame.flexion)
+        if float(np.linalg.norm(d)) > max(MIN_TIP_MOTION, MIN_ACROSS * float(np.linalg.norm(moved))):
+            starts.append(d / np.linalg.norm(d))
+            voters.append(o)
+    # The reach: from the palm towards the middle of the tips (their bounding box's centre, which a gripper's
+    # symmetry keeps on its axis).
+    reach = _unit(_centroid([np.array(tips)]) - palm) if tips else None
+    reach = longest if reach is None else reach
+    if not starts:
+        return HandAxes(reach, None, None)
+    u = np.array(starts)
+    if abs(_convergence(np.array(voters), u)) < CONVERGING:
+        # A hand: the tips start the same way, along the palm normal. Their median, and the median of where the
+        # fingers point (base to tip) for up: a thumb sweeping across the palm or held out sideways tilts neither.
+        normal = _unit(np.median(u, axis=0))
+        if normal is None:
+            normal = _canonical(np.linalg.eigh(u.T @ u)[1][:, -1])
+        fingers = np.median(pointing, axis=0) if pointing else reach
+        return HandAxes(_square(fingers, normal, reach), normal, None)
+    # A gripper: the tips close towards each other. What they share (rising over the palm as they close) removed,
+    # the main axis of the rest (its second moment's main eigenvector) is the closing direction.
+    rest = u - u.mean(axis=0)
+    closing = _canonical(np.linalg.eigh(rest.T @ rest)[1][:, -1])
+    return HandAxes(_square(reach, closing, longest), None, closing)
 
-    approach = None
-    if tips_open:
-        # The median tip, not the mean: a thumb held out sideways must not tilt the axis.
-        approach = _unit(np.median(tips_open, axis=0) - (palm if palm is not None else whole))
-    if approach is None:  # no fingertip geometry: the hand's longest axis
-        everything = np.concatenate([v for v in open_world if v is not None])
-        approach = _canonical(np.linalg.svd(everything - everything.mean(axis=0), full_matrices=False)[2][0])
 
-    # Each finger votes with the direction its tip closes in, across the approach axis, whatever its travel. The
-    # dominant axis of the votes (the main eigenvector of their second moment) is the palm normal when most tips
-    # close along it the same way; a thumb sweeping across the palm does not tilt it. When the votes cancel
-    # along that axis, the tips close towards each other: a gripper, and the axis is its closing direction.
-    motions = [u for o, c in zip(tips_open, tips_closed, strict=True)
-               if (u := _unit((c - o) - approach * float((c - o) @ approach))) is not None]
-    axis, agreement = approach, 0.0
-    if motions:
-        votes = np.array(motions)
-        axis = _canonical(np.linalg.eigh(votes.T @ votes)[1][:, -1])
-        agreement = float(np.mean(votes @ axis))
-    if motions and abs(agreement) > 0.35:
-        # A hand: look at the palm side, turned 35° about the approach axis and raised 20° towards the
-        # fingertips, so flexion (which runs along the palm normal) is not hidden.
-        palm_normal = axis if agreement > 0 else -axis
-        side = np.cross(approach, palm_normal)
-        yaw, pitch = math.radians(35), math.radians(20)
-        back = math.cos(pitch) * (math.cos(yaw) * palm_normal + math.sin(yaw) * side) + math.sin(pitch) * approach
-    elif motions:
+def _convergence(tips: np.ndarray, starts: np.ndarray) -> float:
+    """How head-on the tips start towards each other, over all pairs: 1 when every pair closes along the line
+    between them (a gripper), -1 when they part so (a gripper whose open pose is closed), 0 when they move alike
+    (a hand's fingers curling together) or alone."""
+    rates = []
+    for i, j in itertools.combinations(range(len(tips)), 2):
+        line = _unit(tips[i] - tips[j])
+        if line is not None:
+            rates.append(-0.5 * float(line @ (starts[i] - starts[j])))
+    return float(np.mean(rates)) if rates else 0.0
+
+
+def _square(direction: np.ndarray, axis: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """`direction` without its part along `axis` (unit); `fallback` the same way when little is left."""
+    for d in (direction, fallback):
+        rest = d - axis * float(d @ axis)
+        if float(np.linalg.norm(rest)) > 0.2 * float(np.linalg.norm(d)):
+            return rest / np.linalg.norm(rest)
+    return _perpendicular(axis)
+
+
+def choose_view(hand: HandModel, poser: HandPoser) -> View:
+    """A readable camera from the hand's own geometry (see the module docstring)."""
+    axes = hand_axes(hand, poser)
+    if axes is None:
+        return View.from_axes(np.array([0.0, 0.0, 1.0]), np.array([1.0, -1.0, 0.5]))
+    up = axes.approach
+    pitch = math.radians(PITCH_DEG)
+    if axes.normal is not None:
+        # A hand: look at the palm, turned about the approach axis and raised towards the fingertips, so that
+        # flexion (which starts along the palm normal) is not hidden.
+        side = np.cross(up, axes.normal)
+        yaw = math.radians(YAW_DEG)
+        back = math.cos(pitch) * (math.cos(yaw) * axes.normal + math.sin(yaw) * side) + math.sin(pitch) * up
+        return View.from_axes(up, back, "viewed from the palm side, fingertips up")
+    if axes.closing is not None:
         # A gripper: look across the closing direction, so the jaws move in the picture's plane.
-        across = _unit(np.cross(approach, axis))
-        across = across if across is not None else _perpendicular(approach)
-        pitch = math.radians(20)
-        back = math.cos(pitch) * across + math.sin(pitch) * approach + 0.25 * axis
-    else:
-        back = _perpendicular(approach) + 0.3 * approach
-    return View.from_axes(approach, back)
+        across = np.cross(up, axes.closing)
+        back = math.cos(pitch) * across + math.sin(pitch) * up + 0.25 * axes.closing
+        return View.from_axes(up, back, "viewed across the closing direction, fingertips up")
+    return View.from_axes(up, _perpendicular(up) + 0.3 * up, "fingertips up")
 
 
 # ============================================================================================= drawing
@@ -608,7 +706,7 @@ def render_sheet(hand: HandModel, catalog: ActionCatalog, painter: Painter | Non
         fig.text(12 / width, 1 - 26 / height, f"{hand.name}: {len(actions)} actions", fontsize=15,
                  fontweight="bold", color=INK, va="baseline")
         fig.text(12 / width, 1 - 48 / height,
-                 f"{hand.urdf_path.name} · catalog {catalog.hand} · viewed from the palm side, fingertips up",
+                 f"{hand.urdf_path.name} · catalog {catalog.hand} · {painter.view.seen}",
                  fontsize=8.5, color=MUTED, va="baseline")
         _legend(fig, 12, 64, 8.0)
         for action, world, (left, top, _, bottom) in zip(actions, worlds, boxes, strict=True):
