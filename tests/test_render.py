@@ -16,10 +16,11 @@ from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
 from wildhands import wild_model
 
-from tests.handtext import URDF
+from tests.handtext import URDF, box_stl, write_hand
 from zee import render
 from zee.catalog.files import write_catalog
 from zee.errors import ZeeError
+from zee.extraction.extract import extract
 from zee.hands import bundled
 from zee.model.hand import HandModel
 
@@ -169,9 +170,9 @@ def test_a_catalog_of_another_hand_is_refused() -> None:
         render.action_configuration(gripper, foreign)
 
 
-def prefixed_tiny_hand(directory: Path) -> Path:
-    """The tiny test hand as a .xacro whose every name starts with the argument `prefix`."""
-    prefixed = URDF.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
+def prefixed_tiny_hand(directory: Path, urdf: str = URDF) -> Path:
+    """The tiny test hand as a .xacro whose every name (file names too) starts with the argument `prefix`."""
+    prefixed = urdf.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
         'joint="', 'joint="$(arg prefix)')
     xacro = directory / "tiny.urdf.xacro"
     xacro.write_text(prefixed.replace('<robot name="$(arg prefix)tiny">', '<robot name="tiny" '
@@ -308,3 +309,63 @@ def test_only_the_hands_own_links_are_drawn() -> None:
         drawn = {link for link, mesh in zip(links, poser.meshes, strict=True) if mesh is not None}
         assert drawn and drawn <= hand.hand_links and not drawn & outside, name
         assert poser.skipped == [], name  # what is left out on purpose is no "unsupported shape"
+
+
+# ------------------------------------------------------------------------------------- visual stand-ins
+
+COVERED = URDF.replace("""<link name="palm"><collision>""", """<link name="palm">
+    <visual><geometry><sphere radius="0.5"/></geometry></visual><collision>""").replace("</robot>", """
+  <link name="cover">
+    <visual><origin xyz="0 0 -0.035"/><geometry><mesh filename="cover.stl"/></geometry></visual>
+    <visual><geometry><mesh filename="missing.stl"/></geometry></visual>
+  </link>
+  <link name="knob"><visual><geometry><cylinder radius="0.006" length="0.01"/></geometry></visual></link>
+  <joint name="cover_joint" type="fixed"><parent link="palm"/><child link="cover"/></joint>
+  <joint name="knob_joint" type="fixed"><parent link="left"/><child link="knob"/><origin xyz="-0.01 0 0.03"/></joint>
+</robot>""")
+
+
+def test_links_without_collision_geometry_are_drawn_from_their_visual_geometry(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "plain").mkdir()
+    plain = HandModel(*write_hand(tmp_path / "plain"))
+    (tmp_path / "cover.stl").write_text(box_stl((0.04, 0.02, 0.06)))
+    urdf, srdf = write_hand(tmp_path, COVERED)
+    hand = HandModel(urdf, srdf)
+    poser = render.HandPoser(hand)
+    assert poser.stand_ins.links == ["cover", "knob"]
+    assert poser.links.count("palm") == 1  # a link with collision geometry is drawn from it alone
+    assert len(poser.meshes) == len(poser.placements(hand.open_q)) == len(hand.geom.geometryObjects) + 2
+    assert [s for s in poser.stand_ins.skipped if "missing.stl" in s and "not found" in s]
+    # The cover hangs 6.5 cm below the palm, the knob moves with the left jaw: both in the picture.
+    world = poser.world(hand.open_q)
+    cover = world[poser.links.index("cover")]
+    assert cover is not None and cover[:, 2].min() == pytest.approx(-0.065)
+    closed = poser.world(hand.closed_q)[poser.links.index("knob")]
+    assert closed is not None and not np.allclose(closed, world[poser.links.index("knob")])
+
+    def drawn_height_over_width(h: HandModel) -> float:
+        action = render.select_action(extract(h).catalog, "single_joint_multiple_tips_2", None)
+        picture = decode(render.render_action(h, action))[100:]  # below the caption
+        rows, columns = np.nonzero(np.abs(picture - 255).sum(axis=2) > 40)
+        return float((rows.max() - rows.min()) / (columns.max() - columns.min()))
+
+    # The cover makes the 5 cm hand 6 cm taller: the drawing is that much taller for its width.
+    assert drawn_height_over_width(hand) > 1.4 * drawn_height_over_width(plain)
+    assert render.main([str(urdf), str(srdf), "-o", str(tmp_path / "sheet.png")]) == 0
+    said = capsys.readouterr().err
+    assert "drawn from visual geometry (no collision geometry): cover, knob" in said
+    assert "missing.stl" in said
+
+
+def test_visual_stand_ins_are_read_with_the_hands_own_xacro_arguments(tmp_path: Path) -> None:
+    from zee.model.handinput import HandOptions
+
+    xacro = prefixed_tiny_hand(tmp_path, COVERED)
+    (tmp_path / "l_cover.stl").write_text(box_stl((0.04, 0.02, 0.06)))
+    options = HandOptions(xacro_args=("prefix:=l_",))
+    hand = options.load(xacro, None)
+    assert render.HandPoser(hand, options=options).stand_ins.links == ["l_cover", "l_knob"]
+    # Read again without the argument, the file gives another text: nothing is drawn from it, and it is said.
+    other = render.HandPoser(hand).stand_ins
+    assert other.links == [] and "not the text the hand was loaded from" in other.skipped[0]

@@ -1,8 +1,10 @@
 """`zee render`: a picture of every action a hand can do, drawn offscreen on the CPU.
 
-One tile per catalog action shows the hand's collision geometry in that action's pose (the open pose with
-the action's targets applied, mimic joints expanded by `HandModel.full_positions`), with the tips of the
-involved fingers highlighted, the links the action moves tinted, and, for pinches, the contact point and
+One tile per catalog action shows the hand's own links (below the palm: no arm, wrist or forearm) in that
+action's pose (the open pose with the action's targets applied, mimic joints expanded by
+`HandModel.full_positions`): their collision geometry, and for a link that has none its visual geometry (read
+again from the URDF, which the hand model keeps no visual element of), with the tips of the involved fingers
+highlighted, the links the action moves tinted, and, for pinches, the contact point and
 normal. `--action NAME` draws one action as a single large image.
 
 How it draws: every collision shape (boxes, spheres, cylinders, capsules, cones, ellipsoids, and the
@@ -35,10 +37,12 @@ and the tests use them together through this module (`zee.render.X`).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import math
 import sys
 import textwrap
+import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -216,22 +220,93 @@ def decimate(mesh: Mesh, max_faces: int) -> Mesh:
     return result
 
 
-def hand_meshes(hand: HandModel, face_budget: int = SHEET_BUDGET) -> list[Mesh | None]:
-    """Drawable mesh of every collision geometry of the hand's own links (None where the shape cannot be drawn,
-    and for an arm, wrist or forearm above the palm), with meshes above their share of `face_budget`
-    decimated. Shared with the web viewer."""
+@dataclass(frozen=True)
+class VisualStandIns:
+    """Visual geometry drawn for the hand's links that have no collision geometry."""
+
+    geom: Any  # pinocchio GeometryModel of those links' visual elements, placed like collision geometry
+    links: list[str]  # the links drawn from it, in URDF order
+    skipped: list[str]  # visual elements left out, each with its reason
+
+
+def visual_stand_ins(hand: HandModel, options: HandOptions | None = None) -> VisualStandIns:
+    """The visual geometry of the hand's links without collision geometry, which would otherwise vanish from
+    the picture. The hand model keeps collision geometry only, so the URDF is read again (with the same
+    packages and xacro arguments, `options`); when that no longer gives the text the hand was loaded from, or a
+    visual mesh is missing, that geometry is left out and said so, as it only decorates."""
+    import pinocchio as pin
+
+    from zee.model import limits
+    from zee.model.hand import _find_mesh
+    from zee.model.packages import PackageIndex
+    from zee.model.urdferrors import captured_stderr
+    from zee.model.xacrofile import expand, is_xacro, parse_xacro_args
+    from zee.model.xmlfile import parse_xml, read_text
+
     frames = hand.model.frames
-    raw = [shape_mesh(g.geometry) if frames[g.parentFrame].name in hand.hand_links else None
-           for g in hand.geom.geometryObjects]
+    bare = hand.hand_links - {frames[g.parentFrame].name for g in hand.geom.geometryObjects}
+    empty = VisualStandIns(pin.GeometryModel(), [], [])
+    if not bare:
+        return empty
+    options = options or HandOptions()
+    packages = PackageIndex.from_env(options.package_paths)
+    path = hand.urdf_path
+    try:
+        text = expand(path, parse_xacro_args(options.xacro_args), packages)[0] if is_xacro(path) else read_text(path)
+    except ZeeError as exc:
+        return VisualStandIns(empty.geom, [], [f"visual geometry: {exc}"])
+    if hashlib.sha256(text.encode()).hexdigest() != hand.urdf_sha256:
+        return VisualStandIns(empty.geom, [], [f"visual geometry: {path} is not the text the hand was loaded from"])
+    doc = parse_xml(text, path, "robot")
+    links, skipped = [], []
+    for link in doc.root.findall("link"):
+        name = link.get("name", "")
+        for element in link.findall("collision") + ([] if name in bare else link.findall("visual")):
+            link.remove(element)
+        for visual in link.findall("visual"):
+            if (mesh := visual.find("geometry/mesh")) is None:
+                continue
+            filename, where = mesh.get("filename", ""), f"link '{name}'"
+            try:
+                found = _find_mesh(filename, path.resolve().parent, packages, path, doc.line(mesh), where)
+                if found is not None:
+                    limits.check_mesh(found, path, doc.line(mesh), where)
+                    mesh.set("filename", str(found))
+                    continue
+                reason = "file not found"
+            except ZeeError as exc:
+                reason = str(exc)
+            link.remove(visual)
+            skipped.append(f"{where}: visual mesh '{filename}': {reason}")
+        if link.findall("visual"):
+            links.append(name)
+    if not links:
+        return VisualStandIns(empty.geom, [], skipped)
+    try:
+        with captured_stderr():
+            geom = pin.buildGeomFromUrdfString(hand.model, ET.tostring(doc.root, encoding="unicode"),
+                                               pin.GeometryType.VISUAL)
+    except (ValueError, RuntimeError) as exc:
+        return VisualStandIns(empty.geom, [], [*skipped, f"visual geometry of {', '.join(links)}: {exc}"])
+    return VisualStandIns(geom, links, skipped)
+
+
+def hand_meshes(hand: HandModel, face_budget: int = SHEET_BUDGET, extra: Sequence[Any] = ()) -> list[Mesh | None]:
+    """Drawable mesh of every collision geometry of the hand's own links, then of every `extra` geometry object
+    (visual stand-ins), None where the shape cannot be drawn and for an arm, wrist or forearm above the palm,
+    with meshes above their share of `face_budget` decimated. Shared with the web viewer."""
+    frames = hand.model.frames
+    objects = [*hand.geom.geometryObjects, *extra]
+    raw = [shape_mesh(g.geometry) if frames[g.parentFrame].name in hand.hand_links else None for g in objects]
     total = sum(m.size for m in raw if m is not None)
     if total <= face_budget:
         return raw
     # Primitives are cheap and exact: only meshes are decimated, each to its share of what remains.
-    mesh_total = sum(m.size for m, g in zip(raw, hand.geom.geometryObjects, strict=True)
+    mesh_total = sum(m.size for m, g in zip(raw, objects, strict=True)
                      if m is not None and hasattr(g.geometry, "num_tris"))
     room = max(face_budget - (total - mesh_total), face_budget // 4)
     out: list[Mesh | None] = []
-    for m, g in zip(raw, hand.geom.geometryObjects, strict=True):
+    for m, g in zip(raw, objects, strict=True):
         if m is not None and hasattr(g.geometry, "num_tris"):
             m = decimate(m, max(MIN_MESH_FACES, int(room * m.size / mesh_total)))
         out.append(m)
@@ -253,25 +328,30 @@ def action_configuration(hand: HandModel, action: AnyAction) -> np.ndarray:
 
 
 class HandPoser:
-    """Places the drawable meshes of a hand for a configuration (pinocchio forward kinematics)."""
+    """Places the drawable meshes of a hand for a configuration (pinocchio forward kinematics): its collision
+    geometry, then the visual stand-ins of links that have none (`options` are the hand's loading options)."""
 
-    def __init__(self, hand: HandModel, face_budget: int = SHEET_BUDGET) -> None:
+    def __init__(self, hand: HandModel, face_budget: int = SHEET_BUDGET, options: HandOptions | None = None) -> None:
         import pinocchio as pin
 
         self.hand = hand
-        self.meshes = hand_meshes(hand, face_budget)
+        self.stand_ins = visual_stand_ins(hand, options)
+        objects = [*hand.geom.geometryObjects, *self.stand_ins.geom.geometryObjects]
+        self.links = [hand.model.frames[g.parentFrame].name for g in objects]  # the link of every geometry
+        self.meshes = hand_meshes(hand, face_budget, self.stand_ins.geom.geometryObjects)
         self._data = hand.model.createData()
         self._gdata = pin.GeometryData(hand.geom)
+        self._vdata = pin.GeometryData(self.stand_ins.geom)
+        self.skipped = sorted({type(g.geometry).__name__ for g, m, link in zip(objects, self.meshes, self.links,
+                                                                              strict=True)
+                               if m is None and link in hand.hand_links})
         # The palm's own geometry: what moves with the palm link (a wrist or arm above it may move it).
         palm_joint = hand.model.frames[hand.model.getFrameId(hand.palm)].parentJoint
-        self.palm_geometries = [i for i, (g, m) in enumerate(zip(hand.geom.geometryObjects, self.meshes, strict=True))
+        self.palm_geometries = [i for i, (g, m) in enumerate(zip(objects, self.meshes, strict=True))
                                 if m is not None and g.parentJoint == palm_joint]
-        self.skipped = sorted({type(g.geometry).__name__ for g, m in
-                               zip(hand.geom.geometryObjects, self.meshes, strict=True)
-                               if m is None and hand.model.frames[g.parentFrame].name in hand.hand_links})
 
     def placements(self, q_act: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(rotation, translation) of every collision geometry in the hand's root frame."""
+        """(rotation, translation) of every geometry in the hand's root frame."""
         return self.place(self.hand.full_positions(q_act))
 
     def place(self, full: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -280,7 +360,8 @@ class HandPoser:
 
         q = self.hand.pin_configuration(full)
         pin.updateGeometryPlacements(self.hand.model, self._data, self.hand.geom, self._gdata, q)
-        return [(np.array(m.rotation), np.array(m.translation)) for m in self._gdata.oMg]
+        pin.updateGeometryPlacements(self.hand.model, self._data, self.stand_ins.geom, self._vdata)  # same pose
+        return [(np.array(m.rotation), np.array(m.translation)) for m in [*self._gdata.oMg, *self._vdata.oMg]]
 
     def world(self, q_act: np.ndarray) -> list[np.ndarray | None]:
         """World vertices of every drawable mesh (None where it has none)."""
@@ -534,9 +615,9 @@ def caption(hand: HandModel, action: AnyAction) -> tuple[str, str]:
 class Painter:
     """Draws poses of one hand from one view."""
 
-    def __init__(self, hand: HandModel, face_budget: int = SHEET_BUDGET) -> None:
+    def __init__(self, hand: HandModel, face_budget: int = SHEET_BUDGET, options: HandOptions | None = None) -> None:
         self.hand = hand
-        self.poser = HandPoser(hand, face_budget)
+        self.poser = HandPoser(hand, face_budget, options)
         self.view = choose_view(hand, self.poser)
         self.open_world = self.poser.world(hand.open_q)
         self._tips = {f.name: set(f.geometries) for f in hand.fingers}
@@ -794,17 +875,18 @@ def cmd_render(args: argparse.Namespace) -> int:
         return render_scene(args.urdf, args.srdf, args.sim, args.output)
     urdf, srdf = resolve_hand(args.urdf, args.srdf)
     start = time.perf_counter()
-    hand = HandOptions.from_args(args).load(urdf, srdf, open_state=args.open_state)
+    options = HandOptions.from_args(args)
+    hand = options.load(urdf, srdf, open_state=args.open_state)
     catalog = _load_catalog(hand, args.catalog)
     if args.action:
         action = select_action(catalog, args.action, args.elements)
-        painter = Painter(hand, SINGLE_BUDGET)
+        painter = Painter(hand, SINGLE_BUDGET, options)
         png = render_action(hand, action, painter)
         default = f"{hand.name}.{'_'.join([action.name, *action.elements])}.png"
     else:
         if args.elements:
             raise ZeeError("--elements needs --action")
-        painter = Painter(hand, SHEET_BUDGET)
+        painter = Painter(hand, SHEET_BUDGET, options)
         png = render_sheet(hand, catalog, painter)
         default = f"{hand.name}.actions.png"
     output = Path(args.output or default)
@@ -812,6 +894,12 @@ def cmd_render(args: argparse.Namespace) -> int:
     output.write_bytes(png)
     if painter.poser.skipped:
         print(f"zee render: not drawn (unsupported shapes): {', '.join(painter.poser.skipped)}", file=sys.stderr)
+    stand_ins = painter.poser.stand_ins
+    if stand_ins.links:
+        print(f"zee render: drawn from visual geometry (no collision geometry): {', '.join(stand_ins.links)}",
+              file=sys.stderr)
+    for reason in stand_ins.skipped:
+        print(f"zee render: not drawn: {reason}", file=sys.stderr)
     print(f"wrote {output} ({time.perf_counter() - start:.2f} s)", file=sys.stderr)
     return 0
 
