@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import math
 import os
 import subprocess
 import sys
@@ -13,11 +14,13 @@ import numpy as np
 import pytest
 from conftest import ROOT, extraction, load_hand, tiered
 from PIL import Image
+from wildhands import wild_model
 
-from tests.handtext import URDF
+from tests.handtext import URDF, box_stl, write_hand
 from zee import render
 from zee.catalog.files import write_catalog
 from zee.errors import ZeeError
+from zee.extraction.extract import extract
 from zee.hands import bundled
 from zee.model.hand import HandModel
 
@@ -167,9 +170,9 @@ def test_a_catalog_of_another_hand_is_refused() -> None:
         render.action_configuration(gripper, foreign)
 
 
-def prefixed_tiny_hand(directory: Path) -> Path:
-    """The tiny test hand as a .xacro whose every name starts with the argument `prefix`."""
-    prefixed = URDF.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
+def prefixed_tiny_hand(directory: Path, urdf: str = URDF) -> Path:
+    """The tiny test hand as a .xacro whose every name (file names too) starts with the argument `prefix`."""
+    prefixed = urdf.replace('name="', 'name="$(arg prefix)').replace('link="', 'link="$(arg prefix)').replace(
         'joint="', 'joint="$(arg prefix)')
     xacro = directory / "tiny.urdf.xacro"
     xacro.write_text(prefixed.replace('<robot name="$(arg prefix)tiny">', '<robot name="tiny" '
@@ -203,3 +206,166 @@ def test_the_viewer_draws_the_hand_its_xacro_arguments_give(tmp_path: Path) -> N
             assert viewer.scenes["tiny"].model.actuated == ["l_left_joint"]
         finally:
             viewer.close()
+
+
+# ------------------------------------------------------------------------------------------------ the camera
+
+
+def any_hand(name: str) -> HandModel:
+    return wild_model(name.removeprefix("wild:")) if name.startswith("wild:") else load_hand(name)
+
+
+def frame_positions(hand: HandModel, q_act: np.ndarray, links: list[str]) -> list[np.ndarray]:
+    """Link origins at a pose, from Pinocchio alone."""
+    import pinocchio as pin
+
+    data = hand.model.createData()
+    pin.framesForwardKinematics(hand.model, data, hand.pin_configuration(hand.full_positions(q_act)))
+    return [np.array(data.oMf[hand.model.getFrameId(link)].translation) for link in links]
+
+
+def tip_positions(hand: HandModel, q_act: np.ndarray) -> dict[str, np.ndarray]:
+    """Each finger's fingertip link origin."""
+    return dict(zip([f.name for f in hand.fingers], frame_positions(hand, q_act, [f.fingertip for f in hand.fingers]),
+                    strict=True))
+
+
+def palm_slab_normal(hand: HandModel) -> np.ndarray:
+    """The thinnest axis of the palm link's collision geometry (boxes and meshes) at the open pose, on the side
+    the fingertips go when the hand closes: a reading of the palm that shares nothing with the renderer."""
+    import pinocchio as pin
+
+    data, gdata = hand.model.createData(), pin.GeometryData(hand.geom)
+    pin.updateGeometryPlacements(hand.model, data, hand.geom, gdata,
+                                 hand.pin_configuration(hand.full_positions(hand.open_q)))
+    points = []
+    for g, placement in zip(hand.geom.geometryObjects, gdata.oMg, strict=True):
+        if hand.model.frames[g.parentFrame].name != hand.palm:
+            continue
+        if hasattr(g.geometry, "halfSide"):
+            local = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * g.geometry.halfSide
+        else:
+            local = np.asarray(g.geometry.vertices())
+        points.append(local @ np.array(placement.rotation).T + np.array(placement.translation))
+    stacked = np.concatenate(points)
+    thin = np.linalg.eigh(np.cov((stacked - stacked.mean(axis=0)).T))[1][:, 0]
+    opened, closed = tip_positions(hand, hand.open_q), tip_positions(hand, hand.closed_q)
+    towards = np.mean([closed[f] - opened[f] for f in opened], axis=0)
+    return thin if thin @ towards > 0 else -thin
+
+
+@pytest.mark.parametrize("name", ["bundled:five_finger", "qbhand", "wild:allegro", "wild:shadow"])
+def test_the_camera_looks_at_the_palm_with_the_fingertips_up(name: str) -> None:
+    """Allegro was drawn side-on (its first finger joints spread, and the camera followed the closed pose)."""
+    hand = any_hand(name)
+    view = render.choose_view(hand, render.HandPoser(hand))
+    normal = palm_slab_normal(hand)
+    yaw, pitch = math.radians(render.YAW_DEG), math.radians(render.PITCH_DEG)
+    angle = math.degrees(math.acos(float(view.back @ normal)))
+    assert abs(angle - math.degrees(math.acos(math.cos(yaw) * math.cos(pitch)))) < 12, (name, angle)
+    assert view.seen.startswith("viewed from the palm side")
+    # Fingertips up, not rolled: the picture's horizontal is square to the way the fingers point (the palm link's
+    # origin towards the median fingertip, square to the palm normal), which is up.
+    palm = frame_positions(hand, hand.open_q, [hand.palm])[0]
+    reach = np.median(list(tip_positions(hand, hand.open_q).values()), axis=0) - palm
+    reach -= normal * float(reach @ normal)
+    reach /= np.linalg.norm(reach)
+    assert abs(float(view.right @ reach)) < math.sin(math.radians(12)), name
+    assert float(view.up @ reach) > 0.8, name
+
+
+@pytest.mark.parametrize(("name", "one_side", "other_side"), [
+    ("bundled:parallel_gripper", ["left_jaw"], ["right_jaw"]),
+    ("test_ee", ["finger_1"], ["finger_2", "finger_3"]),
+    ("robotiq_3f", ["finger_middle"], ["finger_1", "finger_2"]),
+    ("wild:robotiq_2f85", ["robotiq_85_left_finger_tip_link"], ["robotiq_85_right_finger_tip_link"]),
+])
+def test_a_gripper_closes_level_in_the_picture(name: str, one_side: list[str], other_side: list[str]) -> None:
+    """Seen across its closing direction, jaws level: test_ee was drawn 40° tilted, robotiq_3f's fingers towards
+    the camera."""
+    hand = any_hand(name)
+    view = render.choose_view(hand, render.HandPoser(hand))
+    tips = tip_positions(hand, hand.open_q)
+    line = np.mean([tips[f] for f in other_side], axis=0) - np.mean([tips[f] for f in one_side], axis=0)
+    line /= np.linalg.norm(line)
+    assert abs(float(view.back @ line)) < 0.3, name  # the jaws move in the picture's plane
+    # Not rolled: up is from the palm towards the middle of the jaws, square to the line between them.
+    middle = 0.5 * (np.mean([tips[f] for f in other_side], axis=0) + np.mean([tips[f] for f in one_side], axis=0))
+    reach = middle - frame_positions(hand, hand.open_q, [hand.palm])[0]
+    reach -= line * float(reach @ line)
+    reach /= np.linalg.norm(reach)
+    assert abs(float(view.right @ reach)) < math.sin(math.radians(3)), name
+    assert float(view.up @ reach) > 0.9, name
+    assert view.seen.startswith("viewed across the closing direction")
+
+
+def test_only_the_hands_own_links_are_drawn() -> None:
+    """Shadow's forearm and wrist and the Panda's arm carry collision geometry, and none of it is drawn."""
+    for name, outside in (("shadow", {"rh_forearm", "rh_wrist"}), ("panda", {f"panda_link{i}" for i in range(8)})):
+        hand = wild_model(name)
+        poser = render.HandPoser(hand)
+        links = [hand.model.frames[g.parentFrame].name for g in hand.geom.geometryObjects]
+        assert outside <= set(links), name
+        drawn = {link for link, mesh in zip(links, poser.meshes, strict=True) if mesh is not None}
+        assert drawn and drawn <= hand.hand_links and not drawn & outside, name
+        assert poser.skipped == [], name  # what is left out on purpose is no "unsupported shape"
+
+
+# ------------------------------------------------------------------------------------- visual stand-ins
+
+COVERED = URDF.replace("""<link name="palm"><collision>""", """<link name="palm">
+    <visual><geometry><sphere radius="0.5"/></geometry></visual><collision>""").replace("</robot>", """
+  <link name="cover">
+    <visual><origin xyz="0 0 -0.035"/><geometry><mesh filename="cover.stl"/></geometry></visual>
+    <visual><geometry><mesh filename="missing.stl"/></geometry></visual>
+  </link>
+  <link name="knob"><visual><geometry><cylinder radius="0.006" length="0.01"/></geometry></visual></link>
+  <joint name="cover_joint" type="fixed"><parent link="palm"/><child link="cover"/></joint>
+  <joint name="knob_joint" type="fixed"><parent link="left"/><child link="knob"/><origin xyz="-0.01 0 0.03"/></joint>
+</robot>""")
+
+
+def test_links_without_collision_geometry_are_drawn_from_their_visual_geometry(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "plain").mkdir()
+    plain = HandModel(*write_hand(tmp_path / "plain"))
+    (tmp_path / "cover.stl").write_text(box_stl((0.04, 0.02, 0.06)))
+    urdf, srdf = write_hand(tmp_path, COVERED)
+    hand = HandModel(urdf, srdf)
+    poser = render.HandPoser(hand)
+    assert poser.stand_ins.links == ["cover", "knob"]
+    assert poser.links.count("palm") == 1  # a link with collision geometry is drawn from it alone
+    assert len(poser.meshes) == len(poser.placements(hand.open_q)) == len(hand.geom.geometryObjects) + 2
+    assert [s for s in poser.stand_ins.skipped if "missing.stl" in s and "not found" in s]
+    # The cover hangs 6.5 cm below the palm, the knob moves with the left jaw: both in the picture.
+    world = poser.world(hand.open_q)
+    cover = world[poser.links.index("cover")]
+    assert cover is not None and cover[:, 2].min() == pytest.approx(-0.065)
+    closed = poser.world(hand.closed_q)[poser.links.index("knob")]
+    assert closed is not None and not np.allclose(closed, world[poser.links.index("knob")])
+
+    def drawn_height_over_width(h: HandModel) -> float:
+        action = render.select_action(extract(h).catalog, "single_joint_multiple_tips_2", None)
+        picture = decode(render.render_action(h, action))[100:]  # below the caption
+        rows, columns = np.nonzero(np.abs(picture - 255).sum(axis=2) > 40)
+        return float((rows.max() - rows.min()) / (columns.max() - columns.min()))
+
+    # The cover makes the 5 cm hand 6 cm taller: the drawing is that much taller for its width.
+    assert drawn_height_over_width(hand) > 1.4 * drawn_height_over_width(plain)
+    assert render.main([str(urdf), str(srdf), "-o", str(tmp_path / "sheet.png")]) == 0
+    said = capsys.readouterr().err
+    assert "drawn from visual geometry (no collision geometry): cover, knob" in said
+    assert "missing.stl" in said
+
+
+def test_visual_stand_ins_are_read_with_the_hands_own_xacro_arguments(tmp_path: Path) -> None:
+    from zee.model.handinput import HandOptions
+
+    xacro = prefixed_tiny_hand(tmp_path, COVERED)
+    (tmp_path / "l_cover.stl").write_text(box_stl((0.04, 0.02, 0.06)))
+    options = HandOptions(xacro_args=("prefix:=l_",))
+    hand = options.load(xacro, None)
+    assert render.HandPoser(hand, options=options).stand_ins.links == ["l_cover", "l_knob"]
+    # Read again without the argument, the file gives another text: nothing is drawn from it, and it is said.
+    other = render.HandPoser(hand).stand_ins
+    assert other.links == [] and "not the text the hand was loaded from" in other.skipped[0]
