@@ -105,3 +105,27 @@ def test_motion_bounds_how_far_a_shape_moves(name: str) -> None:
                 tight = max(tight, moved / bound if bound > 0 else 0.0)
     assert tight > 0.1, f"the bound is never within 10x of the motion ({tight:.3f}): it says too little"
     assert clearance.motion([], hand.full_positions(hand.lower), hand.full_positions(hand.upper)) == 0.0
+
+
+
+@pytest.mark.parametrize("name", ["bundled:five_finger", "two_finger_mimic", "heri_II"])
+def test_swept_bounds_how_much_closer_a_pair_comes_along_a_path(name: str) -> None:
+    """Anywhere on the straight path from one pose to another, a pair is no closer than its distance at the
+    start less what `swept` says (heri_II: non-linear followers, which may move back and forth)."""
+    hand = load_hand(name)
+    rng = np.random.default_rng(5)
+    clearance = Clearance(hand)
+    pairs = list(hand.collision_pairs)
+    tight = 0.0
+    for _ in range(2):
+        start, pose = rng.uniform(hand.lower, hand.upper), rng.uniform(hand.lower, hand.upper)
+        before, d0 = measured(hand, start)
+        bounds = clearance.swept(pairs, before, hand.full_positions(pose))
+        for c in np.linspace(0.0, 1.0, 6):
+            _, d = measured(hand, start + c * (pose - start))
+            for p, bound in zip(pairs, bounds, strict=True):
+                if d0[p] > 0:
+                    assert d[p] >= d0[p] - bound - 1e-9, f"{name} {p} at {c:.1f}: {d0[p]:.6f} m → {d[p]:.6f} m, " \
+                                                         f"swept bound {bound:.6f} m"
+                    tight = max(tight, (d0[p] - d[p]) / bound if bound > 0 else 0.0)
+    assert tight > 0.1, f"the bound is never within 10x of the approach ({tight:.3f}): it says too little"

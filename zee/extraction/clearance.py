@@ -52,6 +52,12 @@ class Clearance:
                 jid = model.parents[jid]
             self._chains.append(weights)
         self._joints = len(hand.joints)
+        # Followers through a non-linear expression may move non-monotonically along a straight path of
+        # their leader: on a path they can be anywhere within their limits.
+        self._non_monotone = [k for k, j in enumerate(hand.joints)
+                              if j.coupling is not None and j.coupling.linear is None]
+        self._lower = np.array([j.lower for j in hand.joints])
+        self._upper = np.array([j.upper for j in hand.joints])
         self._reach = np.zeros((len(objects), self._joints))  # per geometry: the weights of its chain, as a row
         for g, weights in enumerate(self._chains):
             for joint_column, weight in weights.items():
@@ -69,6 +75,16 @@ class Clearance:
         if not geometries:
             return 0.0
         return float((self._reach[geometries] @ np.abs(after - before)).max())
+
+    def swept(self, pairs: list[Pair], start: np.ndarray, end: np.ndarray) -> np.ndarray:
+        """How far (m) any point of one shape of each pair can move relative to the other between full joint
+        values `start` and any configuration on the straight actuated-joint path to `end` (both within the
+        limits): each joint moves monotonically there, but a non-linear follower anywhere in its limits."""
+        change = np.abs(end - start)
+        for k in self._non_monotone:
+            change[k] = max(self._upper[k] - start[k], start[k] - self._lower[k])
+        rows = self._rows(pairs)  # first: it may grow the arrays
+        return self._weights[rows] @ change
 
     def _rows(self, pairs: list[Pair]) -> np.ndarray:
         missing = [p for p in pairs if p not in self._row]

@@ -17,7 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
-from zee.extraction.clearance import SLACK
+from zee.extraction.clearance import SLACK, Clearance
 from zee.model.hand import HandModel
 
 
@@ -41,18 +41,84 @@ def convex(geometry: coal.CollisionGeometry) -> coal.CollisionGeometry:
 
 
 def _skew(r: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+    x, y, z = r.tolist()
+    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
+
+
+class Placements:
+    """Where a hand's geometries are at one configuration (Pinocchio data, coal transforms, joint Jacobians),
+    shared by the shape sets posed there: setting the configuration they already hold costs nothing."""
+
+    def __init__(self, hand: HandModel) -> None:
+        self.hand = hand
+        self.data = hand.model.createData()
+        self.geom_data = pin.GeometryData(hand.geom)
+        self.q_act = np.zeros(len(hand.actuated))
+        self.clamp = True
+        # Joint values of the current configuration, for clearance certificates (None outside the limits).
+        self.full: np.ndarray | None = None
+        self.generation = 0  # counts configurations, so that what depends on one can be kept for it
+        self._key: tuple[bytes, bool] | None = None
+        self._with_jacobians = False
+        self._transforms: list[coal.Transform3s | None] = [None] * len(hand.geom.geometryObjects)
+        self._joint_jacobians: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._coupling: np.ndarray | None = None
+
+    def set(self, q_act: np.ndarray, clamp: bool = True, jacobians: bool = False) -> None:
+        key = (q_act.tobytes(), clamp)
+        if key == self._key and (self._with_jacobians or not jacobians):
+            return
+        self._key, self._with_jacobians = key, jacobians
+        self.q_act, self.clamp = q_act.copy(), clamp
+        full = self.hand.full_positions(q_act, clamp)
+        self.full = full if clamp else None
+        q = self.hand.pin_configuration(full)
+        if jacobians:
+            pin.computeJointJacobians(self.hand.model, self.data, q)
+        else:
+            pin.forwardKinematics(self.hand.model, self.data, q)
+        pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
+        self._transforms = [None] * len(self._transforms)
+        self._joint_jacobians = {}
+        self._coupling = None
+        self.generation += 1
+
+    def transform(self, index: int) -> coal.Transform3s:
+        """coal placement of geometry `index` (made once per configuration)."""
+        transform = self._transforms[index]
+        if transform is None:
+            placement = self.geom_data.oMg[index]
+            transform = self._transforms[index] = coal.Transform3s(placement.rotation, placement.translation)
+        return transform
+
+    def joint_jacobian(self, joint: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linear and angular rows of a joint's Jacobian (world-aligned) and its origin, once per configuration."""
+        cached = self._joint_jacobians.get(joint)
+        if cached is None:
+            model = self.hand.model
+            frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+            J = pin.getJointJacobian(model, self.data, joint, frame).reshape(6, model.nv)
+            cached = self._joint_jacobians[joint] = (J[:3], J[3:], self.data.oMi[joint].translation)
+        return cached
+
+    def coupling(self) -> np.ndarray:
+        """d full_positions / d q_act at the current configuration."""
+        if self._coupling is None:
+            self._coupling = self.hand.coupling_jacobian(self.q_act, self.clamp)
+        return self._coupling
 
 
 class TipGeometry:
-    """Fingertip shapes of one hand, posed at a configuration by `set_configuration`."""
+    """Fingertip shapes of one hand, posed at a configuration by `set_configuration` (on `placements`, which
+    other shape sets of the same hand may share)."""
 
-    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE) -> None:
+    def __init__(self, hand: HandModel, exact: bool, tolerance: float = DEFAULT_CONTACT_TOLERANCE,
+                 placements: Placements | None = None) -> None:
         self.hand = hand
         self.exact = exact
         self.tolerance = tolerance
-        self.data = hand.model.createData()
-        self.geom_data = pin.GeometryData(hand.geom)
+        self.placements = placements if placements is not None else Placements(hand)
+        self.geom_data = self.placements.geom_data
         self._V = hand.velocity_matrix()
         self.shapes: dict[str, list[tuple[int, coal.CollisionGeometry]]] = {}
         for finger in hand.fingers:
@@ -63,50 +129,38 @@ class TipGeometry:
         self._collision_request = coal.CollisionRequest()
         self._collision_request.security_margin = tolerance
         self.queries = 0
-        self._q_act = np.zeros(len(hand.actuated))
-        self._clamp = True
-        self._transforms: dict[int, coal.Transform3s] = {}
-        # Joint values of the current configuration, for clearance certificates (None outside the limits).
-        self.full: np.ndarray | None = None
-        self.generation = 0  # counts configurations, so that what depends on one can be kept for it
+        self.transform = self.placements.transform
+        self._joint_of = [g.parentJoint for g in hand.geom.geometryObjects]
+        self._hulls = {f: [(i, convex(shape)) for i, shape in shapes] for f, shapes in self.shapes.items()}
+        self._clearance = Clearance(hand)  # exact tip distances measured, as certificates
+
+    @property
+    def full(self) -> np.ndarray | None:
+        """Joint values of the current configuration (None outside the limits)."""
+        return self.placements.full
+
+    @property
+    def generation(self) -> int:
+        return self.placements.generation
 
     def _shape(self, index: int) -> coal.CollisionGeometry:
         geometry = self.hand.geom.geometryObjects[index].geometry
         return geometry if self.exact else convex(geometry)
 
     def set_configuration(self, q_act: np.ndarray, clamp: bool = True, jacobians: bool = False) -> None:
-        self._q_act, self._clamp = q_act, clamp
-        full = self.hand.full_positions(q_act, clamp)
-        self.full = full if clamp else None
-        q = self.hand.pin_configuration(full)
-        if jacobians:
-            pin.computeJointJacobians(self.hand.model, self.data, q)
-        else:
-            pin.forwardKinematics(self.hand.model, self.data, q)
-        pin.updateGeometryPlacements(self.hand.model, self.data, self.hand.geom, self.geom_data)
-        self._transforms = {}
-        self.generation += 1
-
-    def transform(self, index: int) -> coal.Transform3s:
-        """coal placement of geometry `index` at the current configuration (made once per configuration)."""
-        transform = self._transforms.get(index)
-        if transform is None:
-            placement = self.geom_data.oMg[index]
-            transform = self._transforms[index] = coal.Transform3s(placement.rotation, placement.translation)
-        return transform
+        self.placements.set(q_act, clamp, jacobians)
 
     def witness(self, i: int, shape1: coal.CollisionGeometry, j: int, shape2: coal.CollisionGeometry) -> Witness:
         """Signed distance of geometry i (as shape1) and geometry j (as shape2) at the current configuration."""
         result = coal.DistanceResult()
         coal.distance(shape1, self.transform(i), shape2, self.transform(j), self._request, result)
         self.queries += 1
-        objects = self.hand.geom.geometryObjects
-        p1, p2 = np.array(result.getNearestPoint1()), np.array(result.getNearestPoint2())
+        p1, p2 = result.getNearestPoint1(), result.getNearestPoint2()  # arrays of their own
         gap = p2 - p1
-        length = float(np.linalg.norm(gap))
+        length = math.sqrt(gap.dot(gap))  # what np.linalg.norm computes
         # Mesh–mesh results carry no normal; for separated shapes the witness line is the normal.
         normal = gap / length if result.min_distance > 0 and length > 1e-12 else np.array(result.normal)
-        return Witness(float(result.min_distance), p1, p2, normal, objects[i].parentJoint, objects[j].parentJoint)
+        return Witness(float(result.min_distance), p1, p2, normal, self._joint_of[i], self._joint_of[j])
 
     def signed_distance(self, i: int, shape1: coal.CollisionGeometry, j: int, shape2: coal.CollisionGeometry) -> float:
         """`witness(...).distance` alone: the same coal query without building the witness."""
@@ -130,18 +184,18 @@ class TipGeometry:
         """A lower bound of `distance(finger1, finger2)`: mesh tips measured by their hulls, which contain them
         (a hull–hull distance costs a hundredth of a mesh–mesh one)."""
         best = math.inf
-        for i, shape1 in self.shapes[finger1]:
-            for j, shape2 in self.shapes[finger2]:
-                best = min(best, self.signed_distance(i, convex(shape1), j, convex(shape2)))
+        for i, hull1 in self._hulls[finger1]:
+            for j, hull2 in self._hulls[finger2]:
+                best = min(best, self.signed_distance(i, hull1, j, hull2))
         return best
 
     def far_partners(self, fingers: tuple[str, ...], enough: float) -> list[Witness]:
         """For each finger whose nearest partner among `fingers` is farther than `enough`, the witness of that
         partner (the first pair in combination order on a tie).
 
-        Witnesses are built only for those, and exact mesh tips are measured only where their hulls could be
-        nearer than the nearest pair found: a pair whose hull distance exceeds that (by more than coal's
-        precision) cannot be the nearest."""
+        Witnesses are built only for those, and exact mesh tips are measured only where they could be nearer
+        than the nearest pair found: not where the pair's hull distance, or what an earlier exact distance
+        leaves of it after the motion since (clearance.py), exceeds that by more than coal's precision."""
         pairs = list(combinations(fingers, 2))
         bounds = {p: self.lower_bound(*p) for p in pairs}  # the distances themselves on hulls
         measured: dict[tuple[str, str], Witness] = {}
@@ -151,6 +205,7 @@ class TipGeometry:
                 return bounds[p]
             if p not in measured:
                 measured[p] = self.distance(*p)
+                self._remember(p, measured[p].distance)
             return measured[p].distance
 
         far: list[Witness] = []
@@ -159,12 +214,27 @@ class TipGeometry:
             for k, p in sorted(enumerate(p for p in pairs if f in p), key=lambda kp: bounds[kp[1]]):
                 if best is not None and (best[0] <= enough or bounds[p] > max(best[0], 0.0) + SLACK):
                     break
+                if best is not None and p not in measured and self._certified(p) > max(best[0], 0.0) + SLACK:
+                    continue  # exactly farther than the nearest found: cannot be it
                 if best is None or (value(p), k) < best[:2]:
                     best = (value(p), k, p)
             assert best is not None
             if best[0] > enough:
                 far.append(measured[best[2]] if best[2] in measured else self.distance(*best[2]))
         return far
+
+    def _remember(self, fingers: tuple[str, str], distance: float) -> None:
+        """Keep an exact distance of single-shape tips as a certificate for nearby configurations."""
+        shapes1, shapes2 = self.shapes[fingers[0]], self.shapes[fingers[1]]
+        if len(shapes1) == 1 and len(shapes2) == 1:
+            self._clearance.record((shapes1[0][0], shapes2[0][0]), self.full, distance)
+
+    def _certified(self, fingers: tuple[str, str]) -> float:
+        """A lower bound of the exact distance of single-shape tips from earlier measurements (−inf: none)."""
+        shapes1, shapes2 = self.shapes[fingers[0]], self.shapes[fingers[1]]
+        if len(shapes1) != 1 or len(shapes2) != 1:
+            return -math.inf
+        return float(self._clearance.bounds([(shapes1[0][0], shapes2[0][0])], self.full)[0])
 
     def touching(self, finger1: str, finger2: str) -> bool:
         """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).
@@ -185,12 +255,12 @@ class TipGeometry:
 
     def gradient(self, witness: Witness) -> np.ndarray:
         """d(distance)/d(q_act) at the configuration last set with `jacobians=True`."""
-        model, data = self.hand.model, self.data
+        placements = self.placements
 
         def point_jacobian(joint: int, point: np.ndarray) -> np.ndarray:
-            J = pin.getJointJacobian(model, data, joint, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).reshape(6, model.nv)
-            return J[:3] - _skew(point - data.oMi[joint].translation) @ J[3:]
+            linear, angular, origin = placements.joint_jacobian(joint)
+            return linear - _skew(point - origin) @ angular
 
         relative = point_jacobian(witness.joint2, witness.point2) - point_jacobian(witness.joint1, witness.point1)
         dv = witness.normal @ relative
-        return (dv @ self._V) @ self.hand.coupling_jacobian(self._q_act, self._clamp)
+        return (dv @ self._V) @ placements.coupling()

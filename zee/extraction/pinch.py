@@ -70,7 +70,7 @@ class PinchSearch:
         self.tolerance = tolerance
         self.resolution = resolution
         self.hull = TipGeometry(hand, exact=False, tolerance=tolerance)
-        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance)
+        self.exact = TipGeometry(hand, exact=True, tolerance=tolerance, placements=self.hull.placements)
         self.collision = SelfCollision(self.hull) if self_collision else None
         self.reach = self.collision.clearance if self.collision is not None else Clearance(hand)
         self.open = hand.open_q.copy()

@@ -10,7 +10,9 @@ concave mesh does not, so where a pair with a mesh overlaps on hulls the exact m
 means no overlap, and meshes that come apart when one moves by the allowed depth along their contact
 normal are no deeper than that.
 A bounding-sphere test skips pairs that are far apart, and a clearance certificate (clearance.py) pairs that
-an earlier distance shows cannot have come into contact since. A pair blocks a motion when it overlaps by
+an earlier measurement shows cannot block yet: the room a pair has before it can block (its hull distance
+plus half the tolerance, or the distance of meshes found apart) shrinks by no more than the motion since, as
+a signed distance of convex shapes changes by no more than their points move. A pair blocks a motion when it overlaps by
 more than half the tolerance: the half left keeps every stored pose inside the tolerance.
 """
 
@@ -66,11 +68,13 @@ class SelfCollision:
         # World centres of the bounding spheres at the posed configuration (generation), placed when first used.
         self._centres, self._placed, self._centres_at = np.zeros((len(objects), 3)), np.zeros(len(objects), bool), -1
         self._pair_arrays: dict[tuple[Pair, ...], tuple[np.ndarray, list[int], np.ndarray]] = {}
+        self._last_pairs: tuple[list[Pair] | None, tuple[np.ndarray, list[int], np.ndarray] | None] = (None, None)
         self._collision_request = coal.CollisionRequest()
         self._contact_request = coal.CollisionRequest()
         self._contact_request.num_max_contacts = 16
         self._hull_request = coal.CollisionRequest()  # with contacts: coal 3.0.3 box–box misses some without
         self._meshes_met: set[Pair] = set()  # mesh pairs whose exact shapes collided when last measured
+        self._separated_by: dict[Pair, int] = {}  # mesh pairs: the mesh that, against the other's hull, was apart
         # Pinocchio joints whose motion moves each geometry (its joint and the joint's ancestors).
         self._ancestors = [set(_ancestors(hand.model.parents, g.parentJoint)) for g in objects]
         posed.set_configuration(hand.open_q)
@@ -96,25 +100,31 @@ class SelfCollision:
 
     # --------------------------------------------------------------------------------------- measuring
 
+    def sphere_gaps(self, pairs: list[Pair]) -> np.ndarray:
+        """Distance between the pairs' bounding spheres (negative: overlapping) at the current configuration."""
+        last, cached = self._last_pairs
+        if pairs is not last or cached is None:  # the same list again (a path's samples) needs no hashing
+            key = tuple(pairs)
+            cached = self._pair_arrays.get(key)
+            if cached is None:
+                index = np.array(pairs)
+                cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
+                                                   self.radius[index].sum(axis=1))
+            self._last_pairs = (pairs, cached)
+        index, used, radii = cached
+        if self._centres_at != self.posed.generation:
+            self._centres_at, self._placed[:] = self.posed.generation, False
+        world, oMg, center, placed = self._centres, self.posed.geom_data.oMg, self.center, self._placed
+        for i in used:
+            if not placed[i]:
+                world[i], placed[i] = oMg[i].act(center[i]), True
+        return np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
+
     def near(self, pairs: list[Pair], margin: float = 0.0) -> list[Pair]:
         """Pairs whose bounding spheres come within `margin` at the current configuration."""
         if not pairs:
             return []
-        key = tuple(pairs)
-        cached = self._pair_arrays.get(key)
-        if cached is None:
-            index = np.array(pairs)
-            cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
-                                               self.radius[index].sum(axis=1))
-        index, used, radii = cached
-        if self._centres_at != self.posed.generation:
-            self._centres_at, self._placed[:] = self.posed.generation, False
-        world, oMg = self._centres, self.posed.geom_data.oMg
-        for i in used:
-            if not self._placed[i]:
-                world[i], self._placed[i] = oMg[i].rotation @ self.center[i] + oMg[i].translation, True
-        gap = np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
-        return [pairs[k] for k in np.flatnonzero(gap < margin)]
+        return [pairs[k] for k in np.flatnonzero(self.sphere_gaps(pairs) < margin)]
 
     def _hulls_collide(self, pair: Pair) -> bool:
         a, b = pair
@@ -151,13 +161,15 @@ class SelfCollision:
         # rather than a collision test: no dearer, and what it finds certifies the pair for nearby poses.
         # Skipped for a pair whose meshes collided when last measured (resting on each other): the test would
         # only say what the exact one below says, at twice its cost.
-        for mesh, hull in ((a, b), (b, a)):
+        # The direction that separated the pair last time first: the same answer, often one query sooner.
+        for mesh, hull in ((b, a), (a, b)) if self._separated_by.get(pair) == b else ((a, b), (b, a)):
             if self.is_mesh[mesh] and pair not in self._meshes_met:
                 self.posed.queries += 1
                 result = coal.DistanceResult()
                 coal.distance(self.exact[mesh], tf(mesh), self.shape[hull], tf(hull), self._distance_request, result)
                 if result.min_distance > 0:
                     self.clearance.record(pair, self.posed.full, result.min_distance)
+                    self._separated_by[pair] = mesh
                     return 0.0
         result = coal.CollisionResult()
         self.posed.queries += 1
@@ -181,19 +193,19 @@ class SelfCollision:
     def deepest(self, pairs: list[Pair]) -> tuple[Pair, float] | None:
         """A pair overlapping more than half the tolerance at the current configuration, or None.
 
-        Pairs certified apart by an earlier measurement (clearance.py) are not measured again; every other
-        pair's hull distance is kept as a certificate when positive."""
-        full, clearance = self.posed.full, self.clearance
+        Pairs with room left by an earlier measurement (see `clearance`) are not measured again; every other
+        pair's measurement is kept as a certificate."""
+        full, clearance, half = self.posed.full, self.clearance, self.tolerance / 2
         near = self.near(pairs)
-        for p, bound in zip(near, clearance.bounds(near, full), strict=True):
-            if bound > SLACK:
+        for p, room in zip(near, clearance.bounds(near, full), strict=True):
+            if room > SLACK:
                 continue
             distance = self.hull_distance(p)
-            if distance > 0:
-                clearance.record(p, full, distance)
+            if distance >= -half:  # the hulls, which contain the shapes, overlap by half the tolerance at most
+                clearance.record(p, full, distance + half)
                 continue
-            d = self.depth(p, self.tolerance / 2, distance)
-            if d > self.tolerance / 2:
+            d = self.depth(p, half, distance)
+            if d > half:
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
         return None
 
@@ -218,6 +230,7 @@ class SelfCollision:
 
     def free_until(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> tuple[float, Block | None]:
         """How far along start → pose (fraction) the hand moves before a pair blocks, bisected; 1.0 if never."""
+        pairs = self.swept(start, pose, pairs)
         previous = 0.0
         for k in range(1, PATH_SAMPLES + 1):
             c = k / PATH_SAMPLES
@@ -235,6 +248,18 @@ class SelfCollision:
                     high, hit = middle, found
             return low, Block(self.links_of(hit[0]), hit[1], high, hit[0])
         return 1.0, None
+
+    def swept(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> list[Pair]:
+        """The pairs (in their order) that may come into contact anywhere on start → pose: the others' bounding
+        spheres at `start` are farther apart than any point of one can move relative to the other on the way
+        (a swept-volume test), so their hulls stay apart and they cannot block there."""
+        if not pairs:
+            return []
+        self.posed.set_configuration(start)
+        gap = self.sphere_gaps(pairs)
+        before, after = self.posed.hand.full_positions(start), self.posed.hand.full_positions(pose)
+        moved = self.clearance.swept(pairs, before, after)
+        return [pairs[k] for k in np.flatnonzero(gap <= moved)]
 
     def stop(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> tuple[np.ndarray, Block | None]:
         """The pose where start → pose first blocks (the pose itself when nothing does), and what blocks it.
