@@ -31,6 +31,15 @@ class Witness:
     joint2: int
 
 
+@dataclass(frozen=True)
+class Far:
+    """A finger's nearest partner, farther than wanted (`TipGeometry.far_partners`)."""
+
+    fingers: tuple[str, str]
+    distance: float
+    witness: Witness | None  # measured with it (exact shapes), or None: built when needed
+
+
 def convex(geometry: coal.CollisionGeometry) -> coal.CollisionGeometry:
     """The shape itself, or the convex hull of a mesh (built once, kept on the mesh)."""
     if not isinstance(geometry, coal.BVHModelBase):
@@ -189,13 +198,13 @@ class TipGeometry:
                 best = min(best, self.signed_distance(i, hull1, j, hull2))
         return best
 
-    def far_partners(self, fingers: tuple[str, ...], enough: float) -> list[Witness]:
-        """For each finger whose nearest partner among `fingers` is farther than `enough`, the witness of that
-        partner (the first pair in combination order on a tie).
+    def far_partners(self, fingers: tuple[str, ...], enough: float) -> list[Far]:
+        """For each finger whose nearest partner among `fingers` is farther than `enough`, that partner and the
+        distance (the first pair in combination order on a tie).
 
-        Witnesses are built only for those, and exact mesh tips are measured only where they could be nearer
-        than the nearest pair found: not where the pair's hull distance, or what an earlier exact distance
-        leaves of it after the motion since (clearance.py), exceeds that by more than coal's precision."""
+        Exact mesh tips are measured only where they could be nearer than the nearest pair found: not where
+        the pair's hull distance, or what an earlier exact distance leaves of it after the motion since
+        (clearance.py), exceeds that by more than coal's precision. Hull witnesses are left to `far_witness`."""
         pairs = list(combinations(fingers, 2))
         bounds = {p: self.lower_bound(*p) for p in pairs}  # the distances themselves on hulls
         measured: dict[tuple[str, str], Witness] = {}
@@ -208,7 +217,7 @@ class TipGeometry:
                 self._remember(p, measured[p].distance)
             return measured[p].distance
 
-        far: list[Witness] = []
+        far: list[Far] = []
         for f in fingers:
             best: tuple[float, int, tuple[str, str]] | None = None
             for k, p in sorted(enumerate(p for p in pairs if f in p), key=lambda kp: bounds[kp[1]]):
@@ -220,8 +229,12 @@ class TipGeometry:
                     best = (value(p), k, p)
             assert best is not None
             if best[0] > enough:
-                far.append(measured[best[2]] if best[2] in measured else self.distance(*best[2]))
+                far.append(Far(best[2], best[0], measured.get(best[2])))
         return far
+
+    def far_witness(self, far: Far) -> Witness:
+        """The witness of a far partner, at the configuration it was found at (a hull one is measured now)."""
+        return far.witness if far.witness is not None else self.distance(*far.fingers)
 
     def _remember(self, fingers: tuple[str, str], distance: float) -> None:
         """Keep an exact distance of single-shape tips as a certificate for nearby configurations."""

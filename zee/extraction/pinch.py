@@ -40,7 +40,18 @@ APERTURE_SAMPLES = 21  # aperture table at 0, 5, …, 100 %
 ACTIVE_SET_ROUNDS = 4  # descents per start, each with one more blocking pair as a constraint
 PENALTY_WEIGHT = 3.0  # self-collision overlap against tip distance: large enough to be an exact penalty
 
-Objective = Callable[[np.ndarray, bool], tuple[float, np.ndarray]]
+
+@dataclass(frozen=True)
+class Evaluation:
+    """An objective's value at a point and its gradient there, computed on demand (call it before evaluating
+    anywhere else): most points a descent tries are rejected on their value, and the gradient with its
+    Jacobians costs more than the value."""
+
+    value: float
+    gradient: Callable[[], np.ndarray]
+
+
+Objective = Callable[[np.ndarray, bool], Evaluation]  # (x, clamp) -> the evaluation at x
 
 
 @dataclass
@@ -124,12 +135,18 @@ class PinchSearch:
             return objective
         collision = self.collision
 
-        def constrained(x: np.ndarray, clamp: bool) -> tuple[float, np.ndarray]:
-            value, grad = objective(x, clamp)
-            if geometry is not self.hull:
-                self.hull.set_configuration(self.full(box, x), clamp, jacobians=True)
-            overlap, overlap_grad = collision.penalty(pairs)
-            return value + PENALTY_WEIGHT * overlap, grad + PENALTY_WEIGHT * overlap_grad[box.joints]
+        def constrained(x: np.ndarray, clamp: bool) -> Evaluation:
+            inner = objective(x, clamp)
+            q = self.full(box, x)
+            self.hull.set_configuration(q, clamp)  # where `objective` posed it: the shared placements
+            overlap, witnesses = collision.penalty(pairs)
+
+            def gradient() -> np.ndarray:
+                grad = inner.gradient()
+                self.hull.set_configuration(q, clamp, jacobians=True)
+                return grad + PENALTY_WEIGHT * collision.penalty_gradient(witnesses)[box.joints]
+
+            return Evaluation(inner.value + PENALTY_WEIGHT * overlap, gradient)
 
         return constrained
 
@@ -152,10 +169,16 @@ class PinchSearch:
             self.blocked = Block(self.collision.links_of(closest[1]), -closest[0], None, closest[1])
 
     def pair_objective(self, box: Box, pair: tuple[str, str], geometry: TipGeometry) -> Objective:
-        def objective(x: np.ndarray, clamp: bool) -> tuple[float, np.ndarray]:
-            geometry.set_configuration(self.full(box, x), clamp, jacobians=True)
+        def objective(x: np.ndarray, clamp: bool) -> Evaluation:
+            q = self.full(box, x)
+            geometry.set_configuration(q, clamp)
             witness = geometry.distance(*pair)
-            return witness.distance, geometry.gradient(witness)[box.joints]
+
+            def gradient() -> np.ndarray:
+                geometry.set_configuration(q, clamp, jacobians=True)
+                return geometry.gradient(witness)[box.joints]
+
+            return Evaluation(witness.distance, gradient)
 
         return objective
 
@@ -164,13 +187,22 @@ class PinchSearch:
         every tip touches another. Overlap between the tips is one of the search's constraints."""
         reach = 0.5 * self.tolerance
 
-        def objective(x: np.ndarray, clamp: bool) -> tuple[float, np.ndarray]:
-            geometry.set_configuration(self.full(box, x), clamp, jacobians=True)
-            value, grad = 0.0, np.zeros(len(box.joints))
-            for w in geometry.far_partners(fingers, reach):
-                value += w.distance - reach
-                grad += geometry.gradient(w)[box.joints]
-            return value, grad
+        def objective(x: np.ndarray, clamp: bool) -> Evaluation:
+            q = self.full(box, x)
+            geometry.set_configuration(q, clamp)
+            far = geometry.far_partners(fingers, reach)
+            value = 0.0
+            for partner in far:
+                value += partner.distance - reach
+
+            def gradient() -> np.ndarray:
+                geometry.set_configuration(q, clamp, jacobians=True)
+                grad = np.zeros(len(box.joints))
+                for partner in far:
+                    grad += geometry.gradient(geometry.far_witness(partner))[box.joints]
+                return grad
+
+            return Evaluation(value, gradient)
 
         return objective
 
@@ -184,7 +216,8 @@ class PinchSearch:
         objective: Objective, x: np.ndarray, box: Box, target: float, clamp: bool = True
     ) -> tuple[np.ndarray, float]:
         """Projected descent of `objective` inside `box` until it is ≤ target or stops improving."""
-        value, grad = objective(x, clamp)
+        first = objective(x, clamp)
+        value, grad = first.value, first.gradient()
         for _ in range(MAX_ITERATIONS):
             if value <= target:
                 break
@@ -196,8 +229,9 @@ class PinchSearch:
             step = min((value - target) / norm2, MAX_STEP / math.sqrt(norm2))
             for _ in range(12):
                 candidate = np.clip(x - step * g, box.lower, box.upper)
-                new_value, new_grad = objective(candidate, clamp)
-                if new_value < value - 1e-9:
+                found = objective(candidate, clamp)
+                if found.value < value - 1e-9:
+                    new_value, new_grad = found.value, found.gradient()
                     break
                 step *= 0.5
             else:

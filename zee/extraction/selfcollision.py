@@ -209,18 +209,26 @@ class SelfCollision:
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
         return None
 
-    def penalty(self, pairs: list[Pair]) -> tuple[float, np.ndarray]:
-        """Σ overlap over pairs (hull depth) and its gradient w.r.t. q_act, at the configuration last set with
-        Jacobians: zero while every pair is apart, so a search keeps it at zero as a constraint."""
-        value, grad = 0.0, np.zeros(len(self.posed.hand.actuated))
+    def penalty(self, pairs: list[Pair]) -> tuple[float, list[Witness]]:
+        """Σ overlap over pairs (hull depth) at the current configuration, and the witnesses of the overlapping
+        ones for its gradient (`penalty_gradient`): zero while every pair is apart, so a search keeps it at
+        zero as a constraint."""
+        value, witnesses = 0.0, []
         for p in self.near(pairs):
             if not self._hulls_collide(p):
                 continue
             w = self.witness(p)
             if w.distance < 0:
                 value -= w.distance
-                grad -= self.posed.gradient(w)
-        return value, grad
+                witnesses.append(w)
+        return value, witnesses
+
+    def penalty_gradient(self, witnesses: list[Witness]) -> np.ndarray:
+        """d penalty / d q_act from its witnesses, at their configuration set again with Jacobians."""
+        grad = np.zeros(len(self.posed.hand.actuated))
+        for w in witnesses:
+            grad -= self.posed.gradient(w)
+        return grad
 
     # ------------------------------------------------------------------------------------------ paths
 
