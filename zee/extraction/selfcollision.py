@@ -75,6 +75,7 @@ class SelfCollision:
         self._hull_request = coal.CollisionRequest()  # with contacts: coal 3.0.3 box–box misses some without
         self._meshes_met: set[Pair] = set()  # mesh pairs whose exact shapes collided when last measured
         self._separated_by: dict[Pair, int] = {}  # mesh pairs: the mesh that, against the other's hull, was apart
+        self._mesh_depths: dict[tuple[Pair, float, bytes, bytes], float] = {}
         # Pinocchio joints whose motion moves each geometry (its joint and the joint's ancestors).
         self._ancestors = [set(_ancestors(hand.model.parents, g.parentJoint)) for g in objects]
         posed.set_configuration(hand.open_q)
@@ -155,6 +156,17 @@ class SelfCollision:
         return self._mesh_depth(pair, at_least, depth)
 
     def _mesh_depth(self, pair: Pair, at_least: float, hull_depth: float) -> float:
+        """`depth` of a pair with a mesh whose hulls overlap by more than `at_least`. Remembered by where the
+        two shapes are: searches come back to the same relative poses (a hand with one actuator, paths
+        shortened and checked again), and the answer there is the same."""
+        oMg = self.posed.geom_data.oMg
+        key = (pair, at_least, oMg[pair[0]].homogeneous.tobytes(), oMg[pair[1]].homogeneous.tobytes())
+        depth = self._mesh_depths.get(key)
+        if depth is None:
+            depth = self._mesh_depths[key] = self._measure_mesh_depth(pair, at_least, hull_depth)
+        return depth
+
+    def _measure_mesh_depth(self, pair: Pair, at_least: float, hull_depth: float) -> float:
         a, b = pair
         tf = self.posed.transform
         # Each mesh against the other's hull first: cheaper, and apart there means apart exactly. A distance
