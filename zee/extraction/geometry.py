@@ -249,21 +249,33 @@ class TipGeometry:
             return -math.inf
         return float(self._clearance.bounds([(shapes1[0][0], shapes2[0][0])], self.full)[0])
 
-    def touching(self, finger1: str, finger2: str) -> bool:
-        """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).
-        Mesh tips are first tested as convex hulls, which contain them: hulls apart means meshes apart."""
+    def hull_contacts(self, finger1: str, finger2: str) -> list[tuple[int, int]]:
+        """The shape pairs of two tips (indices into their shapes) whose convex hulls come within the contact
+        tolerance: the tips can touch only there. A primitive pair is its own hull: its test is final."""
         request = self._collision_request
-        for i, shape1 in self.shapes[finger1]:
-            for j, shape2 in self.shapes[finger2]:
-                tf1, tf2 = self.transform(i), self.transform(j)
-                hull1, hull2 = convex(shape1), convex(shape2)
-                if hull1 is not shape1 or hull2 is not shape2:
+        shapes1, shapes2 = self.shapes[finger1], self.shapes[finger2]
+        found = []
+        for k, (i, hull1) in enumerate(self._hulls[finger1]):
+            for m, (j, hull2) in enumerate(self._hulls[finger2]):
+                if hull1 is not shapes1[k][1] or hull2 is not shapes2[m][1]:
                     self.queries += 1
-                    if not coal.collide(hull1, tf1, hull2, tf2, request, coal.CollisionResult()):
+                    if not coal.collide(hull1, self.transform(i), hull2, self.transform(j), request,
+                                        coal.CollisionResult()):
                         continue
-                self.queries += 1
-                if coal.collide(shape1, tf1, shape2, tf2, request, coal.CollisionResult()):
-                    return True
+                found.append((k, m))
+        return found
+
+    def touching(self, finger1: str, finger2: str, candidates: list[tuple[int, int]] | None = None) -> bool:
+        """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).
+        Mesh tips are first tested as convex hulls, which contain them: hulls apart means meshes apart
+        (`candidates`: `hull_contacts` of the two, when known)."""
+        request = self._collision_request
+        shapes1, shapes2 = self.shapes[finger1], self.shapes[finger2]
+        for k, m in self.hull_contacts(finger1, finger2) if candidates is None else candidates:
+            (i, shape1), (j, shape2) = shapes1[k], shapes2[m]
+            self.queries += 1
+            if coal.collide(shape1, self.transform(i), shape2, self.transform(j), request, coal.CollisionResult()):
+                return True
         return False
 
     def gradient(self, witness: Witness) -> np.ndarray:

@@ -247,11 +247,17 @@ class PinchSearch:
         return {p: self.exact.distance(*p) for p in combinations(fingers, 2)}
 
     def all_touch(self, q: np.ndarray, fingers: tuple[str, ...]) -> bool:
-        """Whether every tip of `fingers` touches another one of them at `q` (exact geometry)."""
+        """Whether every tip of `fingers` touches another one of them at `q` (exact geometry).
+
+        The hulls of every pair first: a tip whose hulls meet none of the others' cannot touch, and saying so
+        needs no mesh test."""
         self.exact.set_configuration(q)
+        candidates = {p: self.exact.hull_contacts(*p) for p in combinations(fingers, 2)}
+        if not all(any(c for p, c in candidates.items() if f in p) for f in fingers):
+            return False
         touching = {f: False for f in fingers}
-        for a, b in combinations(fingers, 2):
-            if not (touching[a] and touching[b]) and self.exact.touching(a, b):
+        for (a, b), shapes in candidates.items():
+            if shapes and not (touching[a] and touching[b]) and self.exact.touching(a, b, shapes):
                 touching[a] = touching[b] = True
         return all(touching.values())
 
