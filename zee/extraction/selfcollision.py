@@ -9,11 +9,13 @@ hulls (coal gives a penetration depth for convex pairs, none for mesh–mesh). A
 concave mesh does not, so where a pair with a mesh overlaps on hulls the exact meshes decide: no collision
 means no overlap, and meshes that come apart when one moves by the allowed depth along their contact
 normal are no deeper than that.
-A bounding-sphere test skips pairs that are far apart, and a clearance certificate (clearance.py) pairs that
-an earlier measurement shows cannot block yet: the room a pair has before it can block (its hull distance
-plus half the tolerance, or the distance of meshes found apart) shrinks by no more than the motion since, as
-a signed distance of convex shapes changes by no more than their points move. A pair blocks a motion when it overlaps by
-more than half the tolerance: the half left keeps every stored pose inside the tolerance.
+A path check first drops the pairs whose bounding spheres are farther apart than the path can move them
+(a swept test); at each pose a bounding-sphere test skips pairs that are far apart, and a clearance
+certificate (clearance.py) pairs that an earlier measurement shows cannot block yet: the room a pair has
+before it can block (its hull distance plus half the tolerance, or the distance of meshes found apart)
+shrinks by no more than the motion since, as a signed distance of convex shapes changes by no more than
+their points move. A pair blocks a motion when it overlaps by more than half the tolerance: the half left
+keeps every stored pose inside the tolerance.
 """
 
 from __future__ import annotations
