@@ -5,7 +5,8 @@ they are. Depth of a pair = minus coal's signed distance of those shapes; for a 
 shapes must also collide (so a concave mesh's hull alone does not count). The model supplies only what the
 description defines: the actuated → full joint map (mimics) and which link pairs are checked (adjacent and
 SRDF-disabled pairs excepted). Pairs already overlapping by more than half the tolerance at the open pose are
-touching by design and not checked (as MoveIt disables pairs in collision at the default pose).
+touching by design and not checked (as MoveIt disables pairs in collision at the default pose). A pair whose
+bounding spheres (around each shape's own bounding box, which holds its hull) are apart is apart.
 """
 
 from __future__ import annotations
@@ -51,6 +52,11 @@ class Checker:
                       if frozenset((names[a], names[b])) in own]
         self.request = coal.DistanceRequest()
         self.request.enable_signed_distance = True
+        for g in self.exact:
+            g.computeLocalAABB()
+        self.centre = [np.array(g.aabb_center) for g in self.exact]
+        self.radius = [float(g.aabb_radius) for g in self.exact]
+        self._tfs: dict[int, coal.Transform3s] = {}
         self.open_depth = self.depths(hand.open_q, self.pairs)
 
     def _pose(self, q_act: np.ndarray) -> None:
@@ -62,10 +68,22 @@ class Checker:
             else:
                 q[joint.idx_q] = value
         pin.updateGeometryPlacements(self.model, self.data, self.geom, self.geom_data, q)
+        self._tfs = {}
 
     def _tf(self, i: int) -> coal.Transform3s:
-        m = self.geom_data.oMg[i]
-        return coal.Transform3s(m.rotation, m.translation)
+        if i not in self._tfs:
+            m = self.geom_data.oMg[i]
+            self._tfs[i] = coal.Transform3s(m.rotation, m.translation)
+        return self._tfs[i]
+
+    def sphere_gaps(self, pairs: list[tuple[int, int]]) -> np.ndarray:
+        """Distance between each pair's bounding spheres at the last pose: no more than the shapes'."""
+        if not pairs:
+            return np.zeros(0)
+        centres = np.array([m.act(c) for m, c in zip(self.geom_data.oMg, self.centre, strict=True)])
+        index = np.array(pairs)
+        radius = np.array(self.radius)
+        return np.linalg.norm(centres[index[:, 0]] - centres[index[:, 1]], axis=1) - radius[index].sum(axis=1)
 
     def depth(self, a: int, b: int, tolerance: float = 0.0) -> float:
         """Hull overlap; with a mesh and more than `tolerance` of it, the exact meshes decide: apart → 0, apart
@@ -101,7 +119,8 @@ class Checker:
         self, q_act: np.ndarray, pairs: list[tuple[int, int]], tolerance: float = 0.0
     ) -> dict[tuple[int, int], float]:
         self._pose(q_act)
-        return {p: self.depth(*p, tolerance) for p in pairs}
+        gaps = self.sphere_gaps(pairs)
+        return {p: -float(gap) if gap > 0 else self.depth(*p, tolerance) for p, gap in zip(pairs, gaps, strict=True)}
 
     def overlaps(
         self, targets: dict[str, float], tolerance: float, allowed_links: set[frozenset[str]]

@@ -114,6 +114,16 @@ def test_a_finger_stops_where_it_would_enter_the_palm() -> None:
                for n in catalog.notes)
 
 
+def test_the_check_finds_a_finger_in_the_palm() -> None:
+    """The independent check can fail: the literal Trig that the extractor stops short goes into the palm."""
+    hand = load_hand("bundled:three_finger")
+    literal = next(a for a in extraction("bundled:three_finger", reference=True).catalog.actions
+                   if a.name == "trig" and a.elements == ["finger_a"])
+    overlaps = Checker(hand).overlaps(literal.targets, DEFAULT_CONTACT_TOLERANCE, set())
+    assert overlaps and any("palm" in " ".join(o.links) for o in overlaps), overlaps
+    assert all(o.depth > DEFAULT_CONTACT_TOLERANCE for o in overlaps)
+
+
 def test_reference_rules_are_recorded_and_deterministic() -> None:
     first = extract(load_hand("test_ee_spread"), reference_rules=True).catalog
     again = extract(HandModel(*corpus_files("test_ee_spread")), reference_rules=True).catalog
