@@ -9,9 +9,13 @@ hulls (coal gives a penetration depth for convex pairs, none for mesh–mesh). A
 concave mesh does not, so where a pair with a mesh overlaps on hulls the exact meshes decide: no collision
 means no overlap, and meshes that come apart when one moves by the allowed depth along their contact
 normal are no deeper than that.
-A bounding-sphere test skips pairs that are far apart, and a clearance certificate (clearance.py) pairs that
-an earlier distance shows cannot have come into contact since. A pair blocks a motion when it overlaps by
-more than half the tolerance: the half left keeps every stored pose inside the tolerance.
+A path check first drops the pairs whose bounding spheres are farther apart than the path can move them
+(a swept test); at each pose a bounding-sphere test skips pairs that are far apart, and a clearance
+certificate (clearance.py) pairs that an earlier measurement shows cannot block yet: the room a pair has
+before it can block (its hull distance plus half the tolerance, or the distance of meshes found apart)
+shrinks by no more than the motion since, as a signed distance of convex shapes changes by no more than
+their points move. A pair blocks a motion when it overlaps by more than half the tolerance: the half left
+keeps every stored pose inside the tolerance.
 """
 
 from __future__ import annotations
@@ -66,11 +70,14 @@ class SelfCollision:
         # World centres of the bounding spheres at the posed configuration (generation), placed when first used.
         self._centres, self._placed, self._centres_at = np.zeros((len(objects), 3)), np.zeros(len(objects), bool), -1
         self._pair_arrays: dict[tuple[Pair, ...], tuple[np.ndarray, list[int], np.ndarray]] = {}
+        self._last_pairs: tuple[list[Pair] | None, tuple[np.ndarray, list[int], np.ndarray] | None] = (None, None)
         self._collision_request = coal.CollisionRequest()
         self._contact_request = coal.CollisionRequest()
         self._contact_request.num_max_contacts = 16
         self._hull_request = coal.CollisionRequest()  # with contacts: coal 3.0.3 box–box misses some without
         self._meshes_met: set[Pair] = set()  # mesh pairs whose exact shapes collided when last measured
+        self._separated_by: dict[Pair, int] = {}  # mesh pairs: the mesh that, against the other's hull, was apart
+        self._mesh_depths: dict[tuple[Pair, float, bytes, bytes], float] = {}
         # Pinocchio joints whose motion moves each geometry (its joint and the joint's ancestors).
         self._ancestors = [set(_ancestors(hand.model.parents, g.parentJoint)) for g in objects]
         posed.set_configuration(hand.open_q)
@@ -96,25 +103,31 @@ class SelfCollision:
 
     # --------------------------------------------------------------------------------------- measuring
 
+    def sphere_gaps(self, pairs: list[Pair]) -> np.ndarray:
+        """Distance between the pairs' bounding spheres (negative: overlapping) at the current configuration."""
+        last, cached = self._last_pairs
+        if pairs is not last or cached is None:  # the same list again (a path's samples) needs no hashing
+            key = tuple(pairs)
+            cached = self._pair_arrays.get(key)
+            if cached is None:
+                index = np.array(pairs)
+                cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
+                                                   self.radius[index].sum(axis=1))
+            self._last_pairs = (pairs, cached)
+        index, used, radii = cached
+        if self._centres_at != self.posed.generation:
+            self._centres_at, self._placed[:] = self.posed.generation, False
+        world, oMg, center, placed = self._centres, self.posed.geom_data.oMg, self.center, self._placed
+        for i in used:
+            if not placed[i]:
+                world[i], placed[i] = oMg[i].act(center[i]), True
+        return np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
+
     def near(self, pairs: list[Pair], margin: float = 0.0) -> list[Pair]:
         """Pairs whose bounding spheres come within `margin` at the current configuration."""
         if not pairs:
             return []
-        key = tuple(pairs)
-        cached = self._pair_arrays.get(key)
-        if cached is None:
-            index = np.array(pairs)
-            cached = self._pair_arrays[key] = (index, sorted(set(index.ravel().tolist())),
-                                               self.radius[index].sum(axis=1))
-        index, used, radii = cached
-        if self._centres_at != self.posed.generation:
-            self._centres_at, self._placed[:] = self.posed.generation, False
-        world, oMg = self._centres, self.posed.geom_data.oMg
-        for i in used:
-            if not self._placed[i]:
-                world[i], self._placed[i] = oMg[i].rotation @ self.center[i] + oMg[i].translation, True
-        gap = np.linalg.norm(world[index[:, 0]] - world[index[:, 1]], axis=1) - radii
-        return [pairs[k] for k in np.flatnonzero(gap < margin)]
+        return [pairs[k] for k in np.flatnonzero(self.sphere_gaps(pairs) < margin)]
 
     def _hulls_collide(self, pair: Pair) -> bool:
         a, b = pair
@@ -145,19 +158,32 @@ class SelfCollision:
         return self._mesh_depth(pair, at_least, depth)
 
     def _mesh_depth(self, pair: Pair, at_least: float, hull_depth: float) -> float:
+        """`depth` of a pair with a mesh whose hulls overlap by more than `at_least`. Remembered by where the
+        two shapes are: searches come back to the same relative poses (a hand with one actuator, paths
+        shortened and checked again), and the answer there is the same."""
+        oMg = self.posed.geom_data.oMg
+        key = (pair, at_least, oMg[pair[0]].homogeneous.tobytes(), oMg[pair[1]].homogeneous.tobytes())
+        depth = self._mesh_depths.get(key)
+        if depth is None:
+            depth = self._mesh_depths[key] = self._measure_mesh_depth(pair, at_least, hull_depth)
+        return depth
+
+    def _measure_mesh_depth(self, pair: Pair, at_least: float, hull_depth: float) -> float:
         a, b = pair
         tf = self.posed.transform
         # Each mesh against the other's hull first: cheaper, and apart there means apart exactly. A distance
         # rather than a collision test: no dearer, and what it finds certifies the pair for nearby poses.
         # Skipped for a pair whose meshes collided when last measured (resting on each other): the test would
         # only say what the exact one below says, at twice its cost.
-        for mesh, hull in ((a, b), (b, a)):
+        # The direction that separated the pair last time first: the same answer, often one query sooner.
+        for mesh, hull in ((b, a), (a, b)) if self._separated_by.get(pair) == b else ((a, b), (b, a)):
             if self.is_mesh[mesh] and pair not in self._meshes_met:
                 self.posed.queries += 1
                 result = coal.DistanceResult()
                 coal.distance(self.exact[mesh], tf(mesh), self.shape[hull], tf(hull), self._distance_request, result)
                 if result.min_distance > 0:
                     self.clearance.record(pair, self.posed.full, result.min_distance)
+                    self._separated_by[pair] = mesh
                     return 0.0
         result = coal.CollisionResult()
         self.posed.queries += 1
@@ -181,34 +207,42 @@ class SelfCollision:
     def deepest(self, pairs: list[Pair]) -> tuple[Pair, float] | None:
         """A pair overlapping more than half the tolerance at the current configuration, or None.
 
-        Pairs certified apart by an earlier measurement (clearance.py) are not measured again; every other
-        pair's hull distance is kept as a certificate when positive."""
-        full, clearance = self.posed.full, self.clearance
+        Pairs with room left by an earlier measurement (see `clearance`) are not measured again; every other
+        pair's measurement is kept as a certificate."""
+        full, clearance, half = self.posed.full, self.clearance, self.tolerance / 2
         near = self.near(pairs)
-        for p, bound in zip(near, clearance.bounds(near, full), strict=True):
-            if bound > SLACK:
+        for p, room in zip(near, clearance.bounds(near, full), strict=True):
+            if room > SLACK:
                 continue
             distance = self.hull_distance(p)
-            if distance > 0:
-                clearance.record(p, full, distance)
+            if distance >= -half:  # the hulls, which contain the shapes, overlap by half the tolerance at most
+                clearance.record(p, full, distance + half)
                 continue
-            d = self.depth(p, self.tolerance / 2, distance)
-            if d > self.tolerance / 2:
+            d = self.depth(p, half, distance)
+            if d > half:
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
         return None
 
-    def penalty(self, pairs: list[Pair]) -> tuple[float, np.ndarray]:
-        """Σ overlap over pairs (hull depth) and its gradient w.r.t. q_act, at the configuration last set with
-        Jacobians: zero while every pair is apart, so a search keeps it at zero as a constraint."""
-        value, grad = 0.0, np.zeros(len(self.posed.hand.actuated))
+    def penalty(self, pairs: list[Pair]) -> tuple[float, list[Witness]]:
+        """Σ overlap over pairs (hull depth) at the current configuration, and the witnesses of the overlapping
+        ones for its gradient (`penalty_gradient`): zero while every pair is apart, so a search keeps it at
+        zero as a constraint."""
+        value, witnesses = 0.0, []
         for p in self.near(pairs):
             if not self._hulls_collide(p):
                 continue
             w = self.witness(p)
             if w.distance < 0:
                 value -= w.distance
-                grad -= self.posed.gradient(w)
-        return value, grad
+                witnesses.append(w)
+        return value, witnesses
+
+    def penalty_gradient(self, witnesses: list[Witness]) -> np.ndarray:
+        """d penalty / d q_act from its witnesses, at their configuration set again with Jacobians."""
+        grad = np.zeros(len(self.posed.hand.actuated))
+        for w in witnesses:
+            grad -= self.posed.gradient(w)
+        return grad
 
     # ------------------------------------------------------------------------------------------ paths
 
@@ -218,6 +252,7 @@ class SelfCollision:
 
     def free_until(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> tuple[float, Block | None]:
         """How far along start → pose (fraction) the hand moves before a pair blocks, bisected; 1.0 if never."""
+        pairs = self.swept(start, pose, pairs)
         previous = 0.0
         for k in range(1, PATH_SAMPLES + 1):
             c = k / PATH_SAMPLES
@@ -235,6 +270,18 @@ class SelfCollision:
                     high, hit = middle, found
             return low, Block(self.links_of(hit[0]), hit[1], high, hit[0])
         return 1.0, None
+
+    def swept(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> list[Pair]:
+        """The pairs (in their order) that may come into contact anywhere on start → pose: the others' bounding
+        spheres at `start` are farther apart than any point of one can move relative to the other on the way
+        (a swept-volume test), so their hulls stay apart and they cannot block there."""
+        if not pairs:
+            return []
+        self.posed.set_configuration(start)
+        gap = self.sphere_gaps(pairs)
+        before, after = self.posed.hand.full_positions(start), self.posed.hand.full_positions(pose)
+        moved = self.clearance.swept(pairs, before, after)
+        return [pairs[k] for k in np.flatnonzero(gap <= moved)]
 
     def stop(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> tuple[np.ndarray, Block | None]:
         """The pose where start → pose first blocks (the pose itself when nothing does), and what blocks it.
