@@ -81,11 +81,12 @@ def action_label(action: AnyAction) -> str:
 class HandScene:
     """One hand's geometry in the page, posed from its measured joint positions."""
 
-    def __init__(self, server: viser.ViserServer, hand_id: str, model: HandModel, x_offset: float) -> None:
+    def __init__(self, server: viser.ViserServer, hand_id: str, model: HandModel, x_offset: float,
+                 options: HandOptions | None = None) -> None:
         self.server = server
         self.hand_id = hand_id
         self.model = model
-        self.poser = HandPoser(model, VIEW_BUDGET)
+        self.poser = HandPoser(model, VIEW_BUDGET, options)  # the options read the hand's visual stand-ins again
         view = choose_view(model, self.poser)
         # Hand frame -> world: the render camera's right, towards-camera and up become +x, -y and +z, so the
         # palm faces a camera on the -y side and the fingers point up.
@@ -233,7 +234,7 @@ class Viewer:
         x = 0.0
         for source in sources:
             hand_id, model = source.load(options)
-            scene = HandScene(self.server, hand_id, model, x)
+            scene = HandScene(self.server, hand_id, model, x, options)
             scene.set_visible(False)  # until its HAL is alive
             # The next hand stands one hand width further, plus a gap.
             x += 0.5 * scene.width + 0.5 * max(scene.width, 0.08) + 0.06
