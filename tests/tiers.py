@@ -24,6 +24,7 @@ import pytest
 import zenoh
 
 TIERS = ("slow", "process")  # after the fast (unmarked) tier, in this order
+TIER_NAMES = ("fast", *TIERS)  # by tier()
 
 
 def tier(item: pytest.Item) -> int:
@@ -56,7 +57,7 @@ def idle_fraction(seconds: float) -> float:
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=tier)  # stable: within a tier, the files' order
     for item in items:  # pytest-xdist's unit of work (--dist loadgroup): one file's tests of one tier
-        item.add_marker(pytest.mark.xdist_group(f"{(('fast', *TIERS))[tier(item)]}:{item.path.name}"))
+        item.add_marker(pytest.mark.xdist_group(f"{TIER_NAMES[tier(item)]}:{item.path.name}"))
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:
@@ -101,8 +102,7 @@ def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
                 entry = totals.setdefault(getattr(report, "tier", 0), [0, 0.0])
                 entry[0] += report.when == "call"
                 entry[1] += report.duration
-    names = ("fast", *TIERS)
-    line = ", ".join(f"{names[t]} {int(n)} tests {s:.1f} s" for t, (n, s) in sorted(totals.items()))
+    line = ", ".join(f"{TIER_NAMES[t]} {int(n)} tests {s:.1f} s" for t, (n, s) in sorted(totals.items()))
     workers = terminalreporter.config.getoption("numprocesses", None) or 0  # -n auto resolved: idle cores
     ran_on = f"{workers} worker{'s' * (workers > 1)}" if workers else "one process"
     if line:
