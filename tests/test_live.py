@@ -498,3 +498,37 @@ def test_ctrl_c_while_the_cli_is_still_importing_exits_130_quietly(tmp_path: Pat
     # 130 from the import or from the command; killed by the signal itself before Python handles it.
     assert set(codes) <= {130, -signal.SIGINT}, codes
     assert 130 in codes, codes
+
+
+# A Ctrl-C the interpreter cannot raise: it lands in a weakref callback of the import machinery (the one dropping a
+# module lock; CI hit it once in five interrupts). Raised there on purpose, before `zee.cli` is imported.
+LOST_INTERRUPT = """
+import builtins, sys, weakref
+import zee.__main__
+
+class Lock:
+    pass
+
+def interrupt(_):
+    raise KeyboardInterrupt
+
+real_import = builtins.__import__
+
+def importing(name, *args, **kwargs):
+    if name == "zee.cli":
+        lock = Lock()
+        dropped = weakref.ref(lock, interrupt)
+        del lock
+    return real_import(name, *args, **kwargs)
+
+builtins.__import__ = importing
+sys.argv = ["zee", "--help"]
+sys.exit(zee.__main__.main())
+"""
+
+
+@pytest.mark.process
+def test_ctrl_c_lost_in_an_import_callback_still_exits_130_quietly(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-c", LOST_INTERRUPT], env=environment(tmp_path, uuid.uuid4().hex),
+                          capture_output=True, text=True, timeout=60)
+    assert (done.returncode, done.stderr, done.stdout) == (130, "", "")
