@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import ROOT, extraction, load_hand, tiered
+from handtext import URDF, box_stl, write_hand
 from PIL import Image
 from wildhands import wild_model
 
-from tests.handtext import URDF, box_stl, write_hand
 from zee import render
 from zee.catalog.files import write_catalog
 from zee.errors import ZeeError

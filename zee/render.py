@@ -237,7 +237,7 @@ def visual_stand_ins(hand: HandModel, options: HandOptions | None = None) -> Vis
     import pinocchio as pin
 
     from zee.model import limits
-    from zee.model.hand import _find_mesh
+    from zee.model.hand import find_mesh
     from zee.model.packages import PackageIndex
     from zee.model.urdferrors import captured_stderr
     from zee.model.xacrofile import expand, is_xacro, parse_xacro_args
@@ -268,7 +268,7 @@ def visual_stand_ins(hand: HandModel, options: HandOptions | None = None) -> Vis
                 continue
             filename, where = mesh.get("filename", ""), f"link '{name}'"
             try:
-                found = _find_mesh(filename, path.resolve().parent, packages, path, doc.line(mesh), where)
+                found = find_mesh(filename, path.resolve().parent, packages, path, doc.line(mesh), where)
                 if found is not None:
                     limits.check_mesh(found, path, doc.line(mesh), where)
                     mesh.set("filename", str(found))
@@ -431,23 +431,16 @@ class FingerFrame:
 
 def finger_frames(hand: HandModel) -> dict[str, FingerFrame]:
     """Every finger's base and flexion axis at the open pose; fingers of prismatic joints only flex along no axis."""
-    import pinocchio as pin
+    from zee.extraction.roles import OpenAxes
 
-    model = hand.model
-    data = model.createData()
-    pin.computeJointJacobians(model, data, hand.pin_configuration(hand.full_positions(hand.open_q)))
+    axes = OpenAxes(hand)
     frames: dict[str, FingerFrame] = {}
     for finger in hand.fingers:
         if not finger.chain:
             continue
-        axis = None
-        revolute = [n for n in finger.chain if hand.joint[n].type != "prismatic"]
-        if revolute:
-            joint_id = model.getJointId(revolute[-1])
-            w = pin.getJointJacobian(model, data, joint_id, pin.ReferenceFrame.WORLD)[3:, model.joints[joint_id].idx_v]
-            axis = _unit(np.asarray(w, dtype=float))
-        base = np.array(data.oMi[model.getJointId(finger.chain[0])].translation)
-        frames[finger.name] = FingerFrame(base, axis)
+        flexion = axes.flexion(finger)
+        base = np.array(axes.data.oMi[hand.model.getJointId(finger.chain[0])].translation)
+        frames[finger.name] = FingerFrame(base, None if flexion is None else flexion[1])
     return frames
 
 

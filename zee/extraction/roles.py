@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-from zee.model.hand import HandModel
+from zee.model.hand import Finger, HandModel
 
 FLEXION, ABDUCTION = "flexion", "abduction"
 MAX_FLEXION_ANGLE = 45.0  # degrees between a flexion joint's axis and the finger's flexion axis
@@ -38,33 +38,48 @@ class JointRole:
         return f"{self.role}: axis {self.angle:.0f}° from {self.reference}'s, {side} {MAX_FLEXION_ANGLE:.0f}°"
 
 
-def joint_roles(hand: HandModel) -> dict[str, JointRole]:
-    """Role of every actuated joint that moves only one finger."""
-    model, data = hand.model, hand.model.createData()
-    q = hand.pin_configuration(hand.full_positions(hand.open_q))
-    pin.computeJointJacobians(model, data, q)
+class OpenAxes:
+    """The hand's joint axes at its open pose, in its root frame (one forward pass shared by every query)."""
 
-    def axis(name: str) -> np.ndarray | None:
-        joint_id = model.getJointId(name)
-        if hand.joint[name].type == "prismatic":
+    def __init__(self, hand: HandModel) -> None:
+        self.hand = hand
+        self.data = hand.model.createData()
+        pin.computeJointJacobians(hand.model, self.data, hand.pin_configuration(hand.full_positions(hand.open_q)))
+
+    def joint(self, name: str) -> np.ndarray | None:
+        """Unit axis of a revolute joint; None for a prismatic one."""
+        if self.hand.joint[name].type == "prismatic":
             return None
-        J = pin.getJointJacobian(model, data, joint_id, pin.ReferenceFrame.WORLD)
+        model = self.hand.model
+        joint_id = model.getJointId(name)
+        J = pin.getJointJacobian(model, self.data, joint_id, pin.ReferenceFrame.WORLD)
         w = J[3:, model.joints[joint_id].idx_v]
         return w / np.linalg.norm(w)
 
+    def flexion(self, finger: Finger) -> tuple[str, np.ndarray] | None:
+        """The finger's flexion axis and the joint it is taken from; None for a finger of prismatic joints."""
+        revolute = [n for n in finger.chain if self.hand.joint[n].type != "prismatic"]
+        if not revolute:
+            return None
+        axis = self.joint(revolute[-1])
+        assert axis is not None
+        return revolute[-1], axis
+
+
+def joint_roles(hand: HandModel) -> dict[str, JointRole]:
+    """Role of every actuated joint that moves only one finger."""
+    axes = OpenAxes(hand)
     roles: dict[str, JointRole] = {}
     for finger in hand.fingers:
         own = [a for a in hand.actuated if hand.joint_tips[a] == (finger.name,)]
-        revolute = [n for n in finger.chain if hand.joint[n].type != "prismatic"]
-        reference = revolute[-1] if revolute else None
+        flexion = axes.flexion(finger)
         for name in own:
             on_chain = [n for n in finger.chain if n == name or _leader(hand, n) == name]
-            a = axis(on_chain[0]) if on_chain else None
-            if a is None or reference is None or len(own) == 1:
+            a = axes.joint(on_chain[0]) if on_chain else None
+            if a is None or flexion is None or len(own) == 1:
                 roles[name] = JointRole(name, finger.name, FLEXION, 0.0, name)
                 continue
-            ref = axis(reference)
-            assert ref is not None
+            reference, ref = flexion
             angle = math.degrees(math.acos(min(1.0, abs(float(a @ ref)))))
             role = FLEXION if angle <= MAX_FLEXION_ANGLE else ABDUCTION
             roles[name] = JointRole(name, finger.name, role, round(angle, 1), reference)

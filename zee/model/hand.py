@@ -259,7 +259,7 @@ class HandModel:
             for mesh in link.findall("collision/geometry/mesh"):
                 filename = mesh.get("filename", "")
                 where = f"link '{link.get('name')}'"
-                path = _find_mesh(filename, base, packages, self.urdf_path, doc.line(mesh), where)
+                path = find_mesh(filename, base, packages, self.urdf_path, doc.line(mesh), where)
                 if path is None:
                     raise MissingMesh(f"mesh file '{filename}' not found", self.urdf_path, doc.line(mesh), where)
                 total += limits.check_mesh(path, self.urdf_path, doc.line(mesh), where)
@@ -619,9 +619,11 @@ def _float(element: ET.Element, attr: str, doc: XmlDocument, default: float | No
     return value
 
 
-def _find_mesh(
+def find_mesh(
     filename: str, base: Path, packages: PackageIndex, urdf: Path, line: int | None, where: str
 ) -> Path | None:
+    """The file a URDF mesh ``filename`` names (``package://``, ``file://``, absolute, or relative to ``base``);
+    None where there is none."""
     if filename.startswith("package://"):
         package, _, rest = filename[len("package://"):].partition("/")
         path = packages.resolve(package, rest, urdf, line, where)
