@@ -202,16 +202,25 @@ def test_a_definition_with_too_many_inner_actions_is_refused_at_decode() -> None
 def test_defining_costs_the_same_with_three_thousand_definitions(five_finger, tmp_path: Path) -> None:
     info, catalog = five_finger
     actions = HandActions(info, catalog, tmp_path / "five_finger.actions.yaml")
-    seconds = []
-    for i in range(3000):
+    for i in range(2800):
+        actions.define(chained(i))
+    few = HandActions(info, catalog, tmp_path / "few" / "five_finger.actions.yaml")
+
+    def cost(hand: HandActions, i: int) -> float:
         start = time.thread_time()  # CPU time of this thread: other processes' load does not count
-        actions.define(chained(i))  # validated and persisted
-        actions.catalog_msgpack()  # and the catalog encoded, as the extractor publishes it
-        seconds.append(time.thread_time() - start)
-    first, last = statistics.median(seconds[:200]), statistics.median(seconds[-200:])
+        hand.define(chained(i))  # validated and persisted
+        hand.catalog_msgpack()  # and the catalog encoded, as the extractor publishes it
+        return time.thread_time() - start
+
+    # The last 200 of 3000 against the first 200 of another hand, alternately: both under the same load.
+    first, last = [], []
+    for i in range(200):
+        first.append(cost(few, i))
+        last.append(cost(actions, 2800 + i))
     # It was linear: every define re-checked all the others, then rewrote the whole file and re-encoded the
     # whole catalog.
-    assert last <= 2 * first, (first, last)
+    assert statistics.median(last) <= 2 * statistics.median(first), (statistics.median(first),
+                                                                       statistics.median(last))
     # A file of a 3000-deep chain loads (the resolver no longer recurses per reference) into the same actions.
     path = tmp_path / "whole" / "five_finger.actions.yaml"
     write_definitions(path, actions.definitions)

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
+from metronome import Metronome
 
 from services.hal_heri import xbot2 as w
 from services.hal_heri.xbot2.client import XBot2Client
@@ -275,15 +276,20 @@ def test_tcp_services_v3b(tmp_path: Path) -> None:
 def test_tcp_state_stream(tmp_path: Path) -> None:
     with emulator(tmp_path, *_tcp_args()) as emu, connected(emu) as client:
         states = []
-        t_end = time.monotonic() + 0.6
-        while time.monotonic() < t_end:
-            states.append(client.wait_state(1.0))
+        # A bare loop on the emulator's schedule (5 ms, resynchronised when over a period late) over the same
+        # window: the pace a loop gets on this machine right now, however loaded.
+        with Metronome(200, 0.6) as metronome:
+            t_end = time.monotonic() + 0.6
+            while time.monotonic() < t_end:
+                states.append(client.wait_state(1.0))
+        baseline = 1 / metronome.pace().rate_hz
         seqs = np.array([s.seq for s in states])
         stamps = np.array([s.stamp for s in states])
         assert len(states) > 50
         assert np.all(np.diff(seqs) >= 1)  # CONFLATE may skip messages, never repeat or reorder
         period = (stamps[-1] - stamps[0]) / (seqs[-1] - seqs[0])
-        assert 0.004 < period < 0.0065, period  # one message per 5 ms cycle
+        # One message per 5 ms cycle: never faster; slower only as much as the bare loop was.
+        assert 0.004 < period < max(0.0065, 1.3 * baseline), (period, baseline)
         last = states[-1]
         assert last.joints.shape == (19, 12) and last.imus.shape == (0, 10)
         np.testing.assert_array_equal(last.joints[:, 5:7], 0.0)  # never-written temperatures
