@@ -21,6 +21,10 @@ controller.
 
 Also measured in the same run: ``raw_writer_msgs_per_s``, the ``mcap`` package's plain writer writing the same
 payload to a file (no Zenoh, no validation): the recorder is judged against it (``raw_writer_ratio``).
+And what the recorder costs against what receiving alone costs: ``recorder_cpu_us_per_msg`` (the recorder
+process's CPU per message at the reported rate, every thread) and ``subscriber_floor_cpu_us_per_msg`` (a
+subscriber that only counts, at the first rate): on 2 cores shared with the publishers, the floor bounds any
+Python recorder's rate.
 
 Last line: one JSON object with msgs_per_s, lost (at msgs_per_s; lost_total over every step tried),
 raw_writer_msgs_per_s, the latency figures and how loaded the machine was (``load``: cpus, load averages at the
@@ -121,7 +125,7 @@ def role_null(args: argparse.Namespace) -> None:
         print("ready", flush=True)
         sys.stdin.read()
         sub.undeclare()
-        print(json.dumps({"received": count[0]}), flush=True)
+        print(json.dumps({"received": count[0], "cpu_s": cpu_seconds(os.getpid())}), flush=True)
 
 
 def role_latency_sub(args: argparse.Namespace) -> None:
@@ -207,6 +211,12 @@ def raw_writer_rate(tmp: Path, messages: int = 300_000) -> float:
 
 
 # =========================================================================== orchestration
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds a process has used so far (every thread, Zenoh's included)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def child(role: str, *extra: str, stdin: bool = False) -> subprocess.Popen[str]:
@@ -297,6 +307,7 @@ def throughput(stack: contextlib.ExitStack, variant: str, rates: Sequence[int], 
         steps: list[dict[str, Any]] = []
         published: dict[str, int] = {}
         for n, rate in enumerate(rates):
+            cpu_before = cpu_seconds(rec.proc.pid)
             pub = child("pub", "--connect", bus.loopback(port), "--rate", str(rate), "--seconds", str(seconds),
                         "--keys", str(KEYS_PER_STEP), "--tag", f"{tag}{n}", "--cc", "block")
             queue_max = 0
@@ -307,12 +318,13 @@ def throughput(stack: contextlib.ExitStack, variant: str, rates: Sequence[int], 
             published.update(res["per_key"])
             expected = base + sum(published.values())
             drain = rec.wait_drained(expected)
+            cpu_us = (cpu_seconds(rec.proc.pid) - cpu_before) / max(res["published"], 1) * 1e6
             st = rec.status()
             base = st.messages - sum(published.values())  # liveliness of the publisher came and went
             steps.append({"offered": rate, "achieved": round(res["achieved"]), "published": res["published"],
-                          "drain_s": round(drain, 3), "queue_max": queue_max})
+                          "drain_s": round(drain, 3), "queue_max": queue_max, "cpu_us_per_msg": round(cpu_us, 2)})
             print(f"  {variant} {rate:>7} msg/s offered: achieved {res['achieved']:.0f}, drained in {drain:.2f} s, "
-                  f"queue max {queue_max}", file=sys.stderr, flush=True)
+                  f"queue max {queue_max}, {cpu_us:.1f} CPU-us per message", file=sys.stderr, flush=True)
             if drain == math.inf or res["achieved"] < 0.97 * rate:
                 break  # the next, higher rate cannot pass either
         final = rec.stop()
@@ -358,6 +370,21 @@ def drop_run(stack: contextlib.ExitStack, rate: int, seconds: float, tmp: Path, 
     null_got = finish(null)["received"]
     return {"offered": rate, "recorder_lost": res["published"] - recorded,
             "null_subscriber_lost": res2["published"] - null_got}
+
+
+def subscriber_floor(rate: int, seconds: float) -> float:
+    """CPU-us per message of a subscriber that only counts, its own process, BLOCK publishers at ``rate``: what
+    receiving alone costs (Zenoh's threads and one Python callback per sample), the floor under the recorder's."""
+    port = bus.free_port()
+    null = child("null", "--listen", bus.loopback(port), stdin=True)
+    wait_ready(null)
+    idle = cpu_seconds(null.pid)
+    pub = child("pub", "--connect", bus.loopback(port), "--rate", str(rate), "--seconds", str(seconds),
+                "--keys", str(KEYS_PER_STEP), "--tag", "f", "--cc", "block")
+    finish(pub, timeout=seconds + 60)
+    time.sleep(0.5)
+    got = finish(null)
+    return (got["cpu_s"] - idle) / max(got["received"], 1) * 1e6
 
 
 LATENCY_RUNS = (  # (name, second subscriber, background load?)
@@ -455,6 +482,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"throughput, {fmt} log:", file=sys.stderr, flush=True)
             runs[fmt] = throughput(cleanup, fmt, rates, seconds, tmp, control_port)
         result["throughput"] = runs
+        floor = subscriber_floor(rates[0], seconds)
+        print(f"a subscriber that only counts, {rates[0]} msg/s: {floor:.1f} CPU-us per message", file=sys.stderr,
+              flush=True)
         if not args.quick:
             print("DROP publishers at the target rate:", file=sys.stderr, flush=True)
             result["drop"] = drop_run(cleanup, args.target, seconds, tmp, control_port)
@@ -469,6 +499,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["lost_total"] = runs["msgpack"]["lost"]  # over every step tried, the failing ones included
     result["raw_writer_msgs_per_s"] = round(raw)
     result["raw_writer_ratio"] = round(result["msgs_per_s"] / raw, 3)
+    steps = runs["msgpack"]["steps"]
+    result["recorder_cpu_us_per_msg"] = next((st["cpu_us_per_msg"] for st in steps
+                                              if st["offered"] == result["msgs_per_s"]), steps[0]["cpu_us_per_msg"])
+    result["subscriber_floor_cpu_us_per_msg"] = round(floor, 2)
     result["load"] = load.report()
     result["json_msgs_per_s"] = runs.get("json", {}).get("msgs_per_s")
     result["json_zstd1_msgs_per_s"] = runs.get("json-zstd1", {}).get("msgs_per_s")
