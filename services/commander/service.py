@@ -357,12 +357,7 @@ class CommanderService:
                      else f"SCHED_FIFO priority {self.rt_priority}")
         slots: list[HandSlot] = []
         while not self._stop.is_set():
-            beat = time.monotonic()
-            if beat - self._loop_beat > SELF_STALL_S:
-                log.warning("control loop stalled for %.1f s (this process or host was not scheduled)",
-                            beat - self._loop_beat)
-                self._doubt_until = beat + RECOVERY_S
-            self._loop_beat = beat
+            self._beat()
             if self._order_changed:
                 self._order_changed = False
                 slots = self._tick_order()
@@ -384,11 +379,23 @@ class CommanderService:
             for slot in due:
                 slot.next_ns += slot.period_ns
             self.states.drain_latest(self._observe)
-            ticks = self._step(due, time.monotonic())
+            # Beat again: a stall since the loop's top (a SIGSTOP there, say) must not pass for silent HALs.
+            ticks = self._step(due, self._beat())
             for k, (slot, tick) in enumerate(ticks):
                 last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
                 with slot.lock:
                     self._emit(slot, tick, flush=last_of_link)
+
+    def _beat(self) -> float:
+        """The control loop's heartbeat: now, after noting whether this process was stalled since the last beat
+        (then HALs that seem silent are given RECOVERY_S before they count as stale or lost)."""
+        beat = time.monotonic()
+        if beat - self._loop_beat > SELF_STALL_S:
+            log.warning("control loop stalled for %.1f s (this process or host was not scheduled)",
+                        beat - self._loop_beat)
+            self._doubt_until = beat + RECOVERY_S
+        self._loop_beat = beat
+        return beat
 
     def _observe(self, state: HandState, sample: zenoh.Sample) -> None:
         slot = self._by_state_key.get(str(sample.key_expr))
