@@ -265,7 +265,8 @@ class PinchSearch:
         self, pose: np.ndarray, fingers: tuple[str, ...], pairs: Sequence[Pair] = ()
     ) -> np.ndarray | None:
         """First pose on the open → `pose` segment where every tip touches another (exact geometry), to within
-        `resolution` of tip motion, provided no pair of `pairs` blocks the way there."""
+        `resolution` of tip motion, provided no pair of `pairs` blocks the way there (kept in `blocked` if one
+        does)."""
         def at(c: float) -> np.ndarray:
             return self.open + c * (pose - self.open)
 
@@ -275,20 +276,30 @@ class PinchSearch:
             before, after = self.hand.full_positions(at(low)), self.hand.full_positions(at(high))
             return self.reach.motion(tips, before, after)
 
-        previous = 0.0
-        for k in range(1, SCAN_STEPS + 1):
-            c = k / SCAN_STEPS
-            if self.all_touch(at(c), fingers):
-                low, high = previous, c
-                for _ in range(MAX_BISECTIONS):
-                    if bracket(low, high) <= self.resolution:
-                        break
-                    middle = 0.5 * (low + high)
-                    low, high = (low, middle) if self.all_touch(at(middle), fingers) else (middle, high)
-                contact = at(high)
-                return None if self.path_blocked(contact, list(pairs)) else contact
-            previous = c
-        return None
+        touching = next((k for k in range(1, SCAN_STEPS + 1) if self.all_touch(at(k / SCAN_STEPS), fingers)), None)
+        if touching is None:
+            return None
+        low, high = (touching - 1) / SCAN_STEPS, touching / SCAN_STEPS
+        # The last pose of the scan before the tips touch lies on the path to the contact too, and is where the
+        # links have closed most: blocked there rules the contact out before its bisection.
+        if low > 0 and (block := self.blocked_on_the_way(at(low), low, pairs)) is not None:
+            self.blocked = block
+            return None
+        for _ in range(MAX_BISECTIONS):
+            if bracket(low, high) <= self.resolution:
+                break
+            middle = 0.5 * (low + high)
+            low, high = (low, middle) if self.all_touch(at(middle), fingers) else (middle, high)
+        contact = at(high)
+        return None if self.path_blocked(contact, list(pairs)) else contact
+
+    def blocked_on_the_way(self, q: np.ndarray, closure: float, pairs: Sequence[Pair]) -> Block | None:
+        """The first pair of `pairs` overlapping more than half the tolerance at `q`, `closure` of the way from
+        open to the pose tried."""
+        if self.collision is None or not pairs:
+            return None
+        hit = self.collision.blocked_at(q, self.collision.swept(self.open, q, list(pairs)))
+        return None if hit is None else Block(self.collision.links_of(hit[0]), hit[1], closure, hit[0])
 
     def aperture_table(self, target: np.ndarray, pair: tuple[str, str]) -> tuple[list[float], list[float]]:
         closures, apertures, smallest = [], [], math.inf
@@ -320,6 +331,16 @@ class PinchSearch:
         mesh = self.collision.is_mesh
         return [p for p in pairs if p[0] in tips and p[1] in tips and not (mesh[p[0]] or mesh[p[1]])]
 
+    def concave_tip_pairs(self, fingers: tuple[str, ...], pairs: list[Pair]) -> set[Pair]:
+        """Pairs between tips of a multi-pinch with a mesh: never a constraint, as a hull constraint would hold
+        concave tips apart that must touch. One that blocks the way ends the start: the descent could only
+        run again with the same objective and constraints to the same pose."""
+        if len(fingers) == 2 or self.collision is None:
+            return set()
+        tips = {i for f in fingers for i in self.hand.finger[f].geometries}
+        mesh = self.collision.is_mesh
+        return {p for p in pairs if p[0] in tips and p[1] in tips and (mesh[p[0]] or mesh[p[1]])}
+
     def tight(self, fingers: tuple[str, ...], extra_starts: Sequence[np.ndarray] = ()) -> np.ndarray | None:
         """A pose where the tips of `fingers` touch within limits (each tip touching another), or None.
 
@@ -334,6 +355,7 @@ class PinchSearch:
         # A multi-pinch starts only from its pairs' contact poses (and their merge): the generic corners
         # rarely bring three tips together and cost most of the search.
         starts = [x[box.joints] for x in extra_starts] if extra_starts else self.starts(box)
+        held_apart = self.concave_tip_pairs(fingers, pairs)
         for start in starts:
             active = self.initial_constraints(fingers, pairs)
             for _ in range(ACTIVE_SET_ROUNDS if len(fingers) == 2 else 2):
@@ -348,7 +370,7 @@ class PinchSearch:
                 contact = self.first_contact(self.full(box, x), fingers, pairs)
                 if contact is not None:
                     return contact
-                if self.blocked is None or self.blocked.pair in active:
+                if self.blocked is None or self.blocked.pair in active or self.blocked.pair in held_apart:
                     break
                 active = [*active, self.blocked.pair]
         return None

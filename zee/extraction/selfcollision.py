@@ -41,7 +41,7 @@ class Block:
 
     links: tuple[str, str]
     depth: float  # m
-    closure: float | None  # fraction of the open → pose path where it first blocks, if on a path
+    closure: float | None  # fraction of the open → pose path where it blocks (first, on a checked path), if on one
     pair: Pair  # the geometry pair
 
     def describe(self) -> str:
