@@ -293,6 +293,26 @@ class PinchSearch:
         contact = at(high)
         return None if self.path_blocked(contact, list(pairs)) else contact
 
+    def blocked_before_hulls_touch(self, pose: np.ndarray, fingers: tuple[str, ...], pairs: list[Pair]) -> Block | None:
+        """A pair of `pairs` blocked at the last scan pose of open → `pose` before every tip's hull meets another's
+        (hull collision tests only: a hundredth of the exact ones)."""
+        if not pairs:
+            return None
+
+        def at(c: float) -> np.ndarray:
+            return self.open + c * (pose - self.open)
+
+        def hulls_meet(q: np.ndarray) -> bool:
+            self.exact.set_configuration(q)
+            met = {f for p in combinations(fingers, 2) if self.exact.hull_contacts(*p) for f in p}
+            return len(met) == len(fingers)
+
+        meeting = next((k for k in range(1, SCAN_STEPS + 1) if hulls_meet(at(k / SCAN_STEPS))), None)
+        if meeting is None or meeting == 1:
+            return None
+        low = (meeting - 1) / SCAN_STEPS
+        return self.blocked_on_the_way(at(low), low, pairs)
+
     def blocked_on_the_way(self, q: np.ndarray, closure: float, pairs: Sequence[Pair]) -> Block | None:
         """The first pair of `pairs` overlapping more than half the tolerance at `q`, `closure` of the way from
         open to the pose tried."""
@@ -346,7 +366,9 @@ class PinchSearch:
 
         Hull descent first; where the hulls meet but the exact shapes do not (concave tips), the descent
         goes on with the exact shapes from there. Self-collision constraints form an active set: a pair that
-        blocks the way to a found pose joins the constraints and the descent runs again from the same start."""
+        blocks the way to a found pose joins the constraints and the descent runs again from the same start.
+        Blocks are looked for where they are cheapest first: at the last scan pose before the tips touch (before
+        an exact descent: before their hulls touch), where the links on the way have closed most."""
         box = self.box(fingers)
         pairs = self.constraint_pairs(fingers)
         target = -PENETRATION_TARGET if len(fingers) == 2 else 0.0
@@ -356,6 +378,8 @@ class PinchSearch:
         # rarely bring three tips together and cost most of the search.
         starts = [x[box.joints] for x in extra_starts] if extra_starts else self.starts(box)
         held_apart = self.concave_tip_pairs(fingers, pairs)
+        tips = {i for f in fingers for i in self.hand.finger[f].geometries}
+        links = [p for p in pairs if not (p[0] in tips and p[1] in tips)]
         for start in starts:
             active = self.initial_constraints(fingers, pairs)
             for _ in range(ACTIVE_SET_ROUNDS if len(fingers) == 2 else 2):
@@ -364,10 +388,16 @@ class PinchSearch:
                 if value > accept:
                     self.note_block(self.full(box, x), active)
                     break
+                block = None
                 if not self.all_touch(self.full(box, x), fingers):
-                    exact = self.constrained(self.objective(box, fingers, self.exact), box, self.exact, active)
-                    x, _ = self.descend(exact, x, box, target)
-                contact = self.first_contact(self.full(box, x), fingers, pairs)
+                    # Concave tips: their hulls touch, the exact shapes not yet. The exact descent stays near the
+                    # hull pose, so a link blocking the way to where the hulls meet ends this round without it.
+                    if (block := self.blocked_before_hulls_touch(self.full(box, x), fingers, links)) is None:
+                        exact = self.constrained(self.objective(box, fingers, self.exact), box, self.exact, active)
+                        x, _ = self.descend(exact, x, box, target)
+                    else:
+                        self.blocked = block
+                contact = self.first_contact(self.full(box, x), fingers, pairs) if block is None else None
                 if contact is not None:
                     return contact
                 if self.blocked is None or self.blocked.pair in active or self.blocked.pair in held_apart:
