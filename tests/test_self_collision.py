@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import msgspec
+import numpy as np
 import pytest
 from conftest import ALL_HANDS, corpus_files, extraction, load_hand, tiered
 from selfcheck import Checker
@@ -20,6 +22,8 @@ from wildhands import wild_extraction, wild_files, wild_model
 from schemas import ActionCatalog, MultiPinchTight, PinchLoose, PinchTight
 from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
 from zee.extraction.extract import extract
+from zee.extraction.pinch import SCAN_STEPS, PinchSearch
+from zee.extraction.selfcollision import Block, Pair
 from zee.model.hand import HandModel
 
 WILD_HANDS = ["allegro", "shadow", "robotiq_2f85", "panda"]
@@ -122,6 +126,40 @@ def test_the_check_finds_a_finger_in_the_palm() -> None:
     overlaps = Checker(hand).overlaps(literal.targets, DEFAULT_CONTACT_TOLERANCE, set())
     assert overlaps and any("palm" in " ".join(o.links) for o in overlaps), overlaps
     assert all(o.depth > DEFAULT_CONTACT_TOLERANCE for o in overlaps)
+
+
+class _Recording(PinchSearch):
+    """A pinch search that keeps, for each contact it rules out, the pose tried and the block it named."""
+
+    def __init__(self, hand: HandModel) -> None:
+        super().__init__(hand)
+        self.ruled_out: list[tuple[np.ndarray, Block]] = []
+
+    def first_contact(self, pose: np.ndarray, fingers: tuple[str, ...],
+                      pairs: Sequence[Pair] = ()) -> np.ndarray | None:
+        before = self.blocked
+        contact = super().first_contact(pose, fingers, pairs)
+        if contact is None and self.blocked is not None and self.blocked is not before:
+            self.ruled_out.append((pose, self.blocked))
+        return contact
+
+
+def test_a_block_before_the_tips_touch_rules_the_contact_out() -> None:
+    """A contact is ruled out where the way to it is blocked before the tips touch, and the block is real: the
+    independent check finds the named links deeper than half the tolerance at the named point of the way."""
+    hand = load_hand("bundled:three_finger")
+    search = _Recording(hand)
+    assert search.tight(("finger_b", "finger_c")) is None
+    assert search.ruled_out
+    check = Checker(hand)
+    for pose, block in search.ruled_out:
+        assert block.closure is not None
+        at = hand.open_q + block.closure * (pose - hand.open_q)
+        pair = next(p for p in check.pairs if {check.link[p[0]], check.link[p[1]]} == set(block.links))
+        assert check.depths(at, [pair], search.tolerance / 2)[pair] > search.tolerance / 2, block
+        # the tips do touch further on: it is the way there that rules the contact out
+        further = hand.open_q + min(1.0, block.closure + 1 / SCAN_STEPS) * (pose - hand.open_q)
+        assert search.all_touch(further, ("finger_b", "finger_c"))
 
 
 def test_reference_rules_are_recorded_and_deterministic() -> None:
