@@ -11,6 +11,9 @@ moves adds its hull overlap (with its gradient) to the objective as an exact pen
 around the rest of the hand; a pose whose path from open still has a pair overlapping is not taken, and the
 pair is kept in `blocked` to explain a rejection. Among the tips of a multi-pinch, every pair is such a
 constraint too: the tips touch, none deeper in another than the tolerance.
+
+(About 440 lines: one search, whose descents, contact scans and block checks share its placements and
+caches; the geometry and the clearance checks are modules of their own.)
 """
 
 from __future__ import annotations
