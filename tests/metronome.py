@@ -38,7 +38,8 @@ class Pace:
 
 
 class Metronome:
-    """``with Metronome(500, 2.0) as m: <the window>`` then ``m.pace()``."""
+    """``with Metronome(500, 2.0) as m: <the window>; m.pace()``, both inside the block: leaving it kills a loop
+    whose window has not ended (on a loaded machine it may end after the caller's)."""
 
     def __init__(self, rate_hz: float, seconds: float) -> None:
         self.rate_hz, self.seconds = rate_hz, seconds

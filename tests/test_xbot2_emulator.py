@@ -282,7 +282,7 @@ def test_tcp_state_stream(tmp_path: Path) -> None:
             t_end = time.monotonic() + 0.6
             while time.monotonic() < t_end:
                 states.append(client.wait_state(1.0))
-        baseline = 1 / metronome.pace().rate_hz
+            baseline = 1 / metronome.pace().rate_hz  # waits for its window to end (leaving the block kills it)
         seqs = np.array([s.seq for s in states])
         stamps = np.array([s.stamp for s in states])
         assert len(states) > 50
