@@ -279,7 +279,7 @@ class PinchSearch:
             before, after = self.hand.full_positions(at(low)), self.hand.full_positions(at(high))
             return self.reach.motion(tips, before, after)
 
-        touching = next((k for k in range(1, SCAN_STEPS + 1) if self.all_touch(at(k / SCAN_STEPS), fingers)), None)
+        touching = self.first_scan_step(pose, lambda q: self.all_touch(q, fingers))
         if touching is None:
             return None
         low, high = (touching - 1) / SCAN_STEPS, touching / SCAN_STEPS
@@ -302,19 +302,22 @@ class PinchSearch:
         if not pairs:
             return None
 
-        def at(c: float) -> np.ndarray:
-            return self.open + c * (pose - self.open)
-
         def hulls_meet(q: np.ndarray) -> bool:
             self.exact.set_configuration(q)
             met = {f for p in combinations(fingers, 2) if self.exact.hull_contacts(*p) for f in p}
             return len(met) == len(fingers)
 
-        meeting = next((k for k in range(1, SCAN_STEPS + 1) if hulls_meet(at(k / SCAN_STEPS))), None)
+        meeting = self.first_scan_step(pose, hulls_meet)
         if meeting is None or meeting == 1:
             return None
         low = (meeting - 1) / SCAN_STEPS
-        return self.blocked_on_the_way(at(low), low, pairs)
+        return self.blocked_on_the_way(self.open + low * (pose - self.open), low, pairs)
+
+    def first_scan_step(self, pose: np.ndarray, holds: Callable[[np.ndarray], bool]) -> int | None:
+        """The first of the SCAN_STEPS poses of open → `pose` (1 = the first step, SCAN_STEPS = `pose`) where
+        `holds`, or None."""
+        steps = range(1, SCAN_STEPS + 1)
+        return next((k for k in steps if holds(self.open + k / SCAN_STEPS * (pose - self.open))), None)
 
     def blocked_on_the_way(self, q: np.ndarray, closure: float, pairs: Sequence[Pair]) -> Block | None:
         """The first pair of `pairs` overlapping more than half the tolerance at `q`, `closure` of the way from
