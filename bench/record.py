@@ -342,7 +342,8 @@ def throughput(stack: contextlib.ExitStack, variant: str, rates: Sequence[int], 
     total = sum(s["recorded"] for s in steps)
     at_rate = next((s for s in steps if s["offered"] == best), steps[0])
     return {"format": variant, "msgs_per_s": best, "lost": sum(s["lost"] for s in steps),
-            "lost_at_rate": at_rate["lost"], "dropped": final.dropped,
+            "lost_at_rate": at_rate["lost"], "cpu_us_per_msg_at_rate": at_rate["cpu_us_per_msg"],
+            "dropped": final.dropped,
             "bytes_per_msg": round(size / max(total, 1), 1), "steps": steps}
 
 
@@ -499,9 +500,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result["lost_total"] = runs["msgpack"]["lost"]  # over every step tried, the failing ones included
     result["raw_writer_msgs_per_s"] = round(raw)
     result["raw_writer_ratio"] = round(result["msgs_per_s"] / raw, 3)
-    steps = runs["msgpack"]["steps"]
-    result["recorder_cpu_us_per_msg"] = next((st["cpu_us_per_msg"] for st in steps
-                                              if st["offered"] == result["msgs_per_s"]), steps[0]["cpu_us_per_msg"])
+    result["recorder_cpu_us_per_msg"] = runs["msgpack"]["cpu_us_per_msg_at_rate"]
     result["subscriber_floor_cpu_us_per_msg"] = round(floor, 2)
     result["load"] = load.report()
     result["json_msgs_per_s"] = runs.get("json", {}).get("msgs_per_s")
