@@ -11,7 +11,7 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from pathlib import Path
 
@@ -367,10 +367,11 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
     pubs = [bus.MsgPublisher(a, f"zee/h{k}/state") for k in range(3)]
     got: list[tuple[str, int]] = []
     # A second subscriber of the same session gets each sample in the same dispatch as `sub`'s queue: once it
-    # has counted the fifteen, they are all waiting in `sub`, however slowly a loaded host delivers them.
-    arrived: list[int] = []
+    # has counted a sample, that sample is waiting in `sub`, however slowly a loaded host delivers it.
+    arrived: list[tuple[str, int]] = []
     decode = bus.msgpack_decoder(HandState).decode
-    counter = b.declare_subscriber("zee/*/state", lambda s: arrived.append(decode(s.payload.to_bytes()).seq))
+    counter = b.declare_subscriber(
+        "zee/*/state", lambda s: arrived.append(((m := decode(s.payload.to_bytes())).hand, m.seq)))
     try:
         probes = 0
 
@@ -383,12 +384,18 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
         assert eventually(probe)
         # Every probe counted means every probe is in `sub` too: drained here, none is left in flight to be
         # counted with the states below.
-        assert eventually(lambda: arrived.count(0) >= probes, timeout=20), (probes, arrived)
+        assert eventually(lambda: arrived.count(("h0", 0)) >= probes, timeout=20), (probes, arrived)
         sub.drain(lambda m, _s: None)
-        for seq in range(1, 6):  # a loop that fell behind: five states of each hand waiting
+        # A loop that fell behind: five states of each hand waiting. Each is sent once the one before has
+        # arrived: a DROP publisher whose transmit queue is still full (a loaded host not running Zenoh's
+        # thread) drops the sample, and that is not what this test is about.
+        def has_arrived(hand: str, seq: int) -> Callable[[], bool]:
+            return lambda: (hand, seq) in arrived
+
+        for seq in range(1, 6):
             for k, pub in enumerate(pubs):
                 pub.put(HandState(f"h{k}", seq, 1, ["j"], [float(seq)]), flush=True)
-        assert eventually(lambda: sum(seq > 0 for seq in arrived) >= 15, timeout=20), arrived  # not the probes
+                assert eventually(has_arrived(f"h{k}", seq), timeout=20), arrived
         decoded_before = sub.received
         assert sub.drain_latest(lambda m, _s: got.append((m.hand, m.seq))) == 15
         assert sorted(got) == [("h0", 5), ("h1", 5), ("h2", 5)]
