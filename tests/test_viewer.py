@@ -34,7 +34,7 @@ from zee.hands import bundled
 from zee.model.hand import HandModel
 from zee.stack import Stack
 
-pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]  # the test itself takes ~15 s
+pytestmark = [pytest.mark.process, pytest.mark.timeout(600)]  # ~15 s alone; minutes on a host busy with other work
 
 CHROMIUM = Path("/usr/bin/chromium")
 # Headless on a machine without GPU or network: software WebGL (SwiftShader, opted in explicitly rather than
@@ -85,11 +85,11 @@ class Browser:
         for domain in ("Runtime", "Log", "Page"):
             self.call(f"{domain}.enable")
 
-    def call(self, method: str, **params: Any) -> dict[str, Any]:
+    def call(self, method: str, timeout: float = 60, **params: Any) -> dict[str, Any]:
         request = next(self._ids)
         self.ws.send(json.dumps({"id": request, "method": method, "params": params}))
         while True:
-            message = json.loads(self.ws.recv(timeout=60))
+            message = json.loads(self.ws.recv(timeout=timeout))
             if message.get("id") == request:
                 if "error" in message:
                     raise RuntimeError(f"{method}: {message['error']}")
@@ -140,7 +140,8 @@ class Browser:
             self.call("Input.dispatchMouseEvent", type=kind, x=x, y=y, button="left", clickCount=1)
 
     def screenshot(self, path: Path) -> np.ndarray:
-        data = base64.b64decode(self.call("Page.captureScreenshot", format="png")["data"])
+        # A frame of software WebGL: on a host with both cores taken by others, over a minute has been seen.
+        data = base64.b64decode(self.call("Page.captureScreenshot", timeout=180, format="png")["data"])
         path.write_bytes(data)
         return np.asarray(Image.open(io.BytesIO(data)).convert("RGB")).astype(int)
 
