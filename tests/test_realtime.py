@@ -3,12 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import threading
 
 import pytest
+from conftest import eventually
 
 from services.commander.service import build_parser
+from services.hal_dummy.service import DummyHal
+from zee import bus
+from zee.hal import HalRunner, Sensed
+from zee.hands import bundled
+from zee.model.hand import HandModel
 from zee.realtime import make_realtime, rt_priority
 
 
@@ -44,6 +51,40 @@ def test_the_commanders_rt_priority_option_is_checked(text: str) -> None:
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--rt-priority", text])
     assert build_parser().parse_args(["--rt-priority", "20"]).rt_priority == 20
+
+
+@pytest.mark.parametrize("module, builder", [
+    ("services.hal_dummy.service", "build_parser"), ("services.hal_heri.service", "build_arg_parser"),
+    ("services.hal_mujoco.service", "build_parser"), ("services.hal_robotiq.service", "build_arg_parser"),
+])
+def test_every_hal_service_takes_a_checked_rt_priority(
+    module: str, builder: str, capsys: pytest.CaptureFixture[str],
+) -> None:
+    parser = getattr(importlib.import_module(module), builder)()
+    assert "--rt-priority N" in parser.format_help()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--rt-priority", "100"])
+    assert "argument --rt-priority: expected a real-time priority" in capsys.readouterr().err
+
+
+@pytest.mark.process
+def test_a_hal_runs_its_loop_under_sched_fifo_when_asked(port: int) -> None:
+    policies: set[int] = set()
+
+    class PolicyHal(DummyHal):
+        def sense(self) -> Sensed:
+            policies.add(os.sched_getscheduler(0))  # 0: the thread calling, the loop's
+            return super().sense()
+
+    hal = PolicyHal("gripper", HandModel(*bundled()["parallel_gripper"]))
+    with HalRunner(hal, config=bus.peer_config([bus.loopback(port)]), rt_priority=5) as runner:
+        assert eventually(lambda: runner.cycles > 3)
+    permitted: list[bool] = []  # whether this run may ask at all (root or CAP_SYS_NICE)
+    probe = threading.Thread(target=lambda: permitted.append(make_realtime(5) is None))
+    probe.start()
+    probe.join()
+    assert policies == ({os.SCHED_FIFO} if permitted[0] else {os.SCHED_OTHER})
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the loop's thread only
 
 
 def test_zee_passes_options_through_to_its_services(capsys: pytest.CaptureFixture[str]) -> None:

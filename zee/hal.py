@@ -46,6 +46,7 @@ from zee.halcore import DEFAULT_RATE_HZ, DEFAULT_WATCHDOG_S, BadHal, HalCore, Jo
 from zee.keys import HAL_INFO
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import source_of
+from zee.realtime import add_rt_priority_argument, enter_realtime
 
 __all__ = [
     "HAL_INFO_SUFFIX",
@@ -155,12 +156,18 @@ class Hal(ABC):
         return HalRunner(self, config=config, space=space).serve()
 
 
+def add_loop_arguments(p: argparse.ArgumentParser) -> None:
+    """What every HAL service's loop takes (read by :func:`serve_from_args`): ``--rt-priority``."""
+    add_rt_priority_argument(p, "the HAL loop", "steady state periods on a busy machine")
+
+
 def serve_from_args(hal: Hal, args: argparse.Namespace, extra_stats: Callable[[], dict[str, Any]] | None = None) -> int:
     """A HAL service's main after its HAL is built: serve ``hal`` with the session options and ``--standby`` of
-    :func:`zee.cliargs.add_service_arguments`; with a ``--stats`` option set, print the loop statistics (and
-    ``extra_stats()``) as one JSON line on exit. Returns the exit code."""
+    :func:`zee.cliargs.add_service_arguments` and the loop options of :func:`add_loop_arguments`; with a
+    ``--stats`` option set, print the loop statistics (and ``extra_stats()``) as one JSON line on exit. Returns
+    the exit code."""
     runner = HalRunner(hal, config=session_config_from_args(args), space=bus.KeySpace.from_env(),
-                       embedded_port=embedded_port(args))
+                       embedded_port=embedded_port(args), rt_priority=args.rt_priority)
     code = runner.serve(standby=args.standby)
     if getattr(args, "stats", False):
         print(json.dumps({**dataclasses.asdict(runner.stats()), **(extra_stats() if extra_stats else {})}), flush=True)
@@ -204,10 +211,12 @@ class HalRunner:
         config: Mapping[str, Any] | zenoh.Config | None = None,
         space: bus.KeySpace | None = None,
         embedded_port: int = bus.DEFAULT_PORT,
+        rt_priority: int = 0,
     ) -> None:
         self.hal = hal
         self.config = config
         self.embedded_port = embedded_port
+        self.rt_priority = rt_priority  # SCHED_FIFO priority of the loop thread (zee.realtime; 0: normal)
         self.space = space or bus.KeySpace.from_env()
         self._standby: bool | None = None  # serve(): refuse (False) or wait (True) if the hand has a HAL
         self.keys = self.space.hand(hal.hand)
@@ -348,6 +357,7 @@ class HalRunner:
     # ---------------------------------------------------------------- loop
 
     def _loop(self, pub: bus.MsgPublisher, stop: threading.Event) -> None:
+        enter_realtime(self.rt_priority, f"HAL {self.hal.hand} loop", log)
         period = self.period_ns
         deadline = time.monotonic_ns()
         last_start: int | None = None

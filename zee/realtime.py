@@ -12,11 +12,13 @@ loop runs at normal priority and says why.
 
 from __future__ import annotations
 
+import argparse
+import logging
 import os
 
 from zee.cliargs import integer_between
 
-__all__ = ["MAX_PRIORITY", "make_realtime", "rt_priority"]
+__all__ = ["MAX_PRIORITY", "add_rt_priority_argument", "enter_realtime", "make_realtime", "rt_priority"]
 
 MAX_PRIORITY = 99
 
@@ -42,4 +44,19 @@ def make_realtime(priority: int) -> str | None:
     return None
 
 
+def enter_realtime(priority: int, loop: str, log: logging.Logger) -> None:
+    """:func:`make_realtime` for the calling thread, the ``loop`` named in the log line saying how it runs."""
+    why_not = make_realtime(priority)
+    if priority:
+        log.info("%s: %s", loop, f"normal priority, SCHED_FIFO {why_not}" if why_not
+                 else f"SCHED_FIFO priority {priority}")
+
+
 rt_priority = integer_between(0, MAX_PRIORITY, "a real-time priority (0: off)")  # a --rt-priority option's type
+
+
+def add_rt_priority_argument(p: argparse.ArgumentParser, loop: str, why: str) -> None:
+    """The ``--rt-priority N`` option of a service with a periodic ``loop`` (e.g. "the control loop")."""
+    p.add_argument("--rt-priority", type=rt_priority, default=0, metavar="N",
+                   help=f"run {loop} under SCHED_FIFO at priority N (1-99; needs root or CAP_SYS_NICE): {why} "
+                   "(default 0: off)")

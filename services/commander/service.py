@@ -50,7 +50,7 @@ from zee.hal import DEFAULT_RATE_HZ, hal_info_key, query_hal_infos
 from zee.keys import CATALOG, MODEL, STATE
 from zee.lifecycle import AlreadyServed, claim
 from zee.provenance import Intruders, source_of
-from zee.realtime import make_realtime, rt_priority
+from zee.realtime import add_rt_priority_argument, enter_realtime
 
 log = logging.getLogger("zee.commander")
 RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch, per hand
@@ -351,10 +351,7 @@ class CommanderService:
         the states after sending would steady the send time a little, but a motion would then start
         from a pose one period old: a hand holding an object was seen pulled back into a stall.)
         """
-        why_not = make_realtime(self.rt_priority)
-        if self.rt_priority:
-            log.info("control loop: %s", f"normal priority, SCHED_FIFO {why_not}" if why_not
-                     else f"SCHED_FIFO priority {self.rt_priority}")
+        enter_realtime(self.rt_priority, "control loop", log)
         slots: list[HandSlot] = []
         while not self._stop.is_set():
             self._beat()
@@ -638,9 +635,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--default-rate", type=positive, default=DEFAULT_RATE_HZ, metavar="HZ",
                         help=f"rate for HALs that do not publish their info (default {DEFAULT_RATE_HZ:g})")
-    parser.add_argument("--rt-priority", type=rt_priority, default=0, metavar="N",
-                        help="run the control loop under SCHED_FIFO at priority N (1-99; needs root or "
-                        "CAP_SYS_NICE): steady set-point periods on a busy machine (default 0: off)")
+    add_rt_priority_argument(parser, "the control loop", "steady set-point periods on a busy machine")
     parser.add_argument("--journal", type=Path, metavar="PATH",
                         help="the file of running goals, so that a restarted commander ends them (default: "
                         "commander-<root>-<mesh>.json in $ZEE_STATE_DIR, $XDG_STATE_HOME/zee or ~/.local/state/zee)")

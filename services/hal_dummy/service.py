@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from services.hal_dummy.sim import DummyHand, VirtualObject
 from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, serve_from_args
+from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, add_loop_arguments, serve_from_args
 from zee.model.hand import HandModel
 from zee.model.handinput import HandOptions
 
@@ -66,6 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     HandOptions.add_arguments(parser)
     parser.add_argument("--freeze", action="append", default=[], metavar="JOINT",
                         help="simulate a motor fault: this actuated joint never moves (repeatable)")
+    add_loop_arguments(parser)
     add_service_arguments(parser)
     return parser
 

@@ -26,7 +26,7 @@ from zee.cliargs import (
     positive,
 )
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_WATCHDOG_S, serve_from_args
+from zee.hal import DEFAULT_WATCHDOG_S, add_loop_arguments, serve_from_args
 from zee.model.handinput import HandOptions
 
 from .config import HeriConfig
@@ -105,6 +105,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--stats", action="store_true", help="print loop statistics as one JSON line on exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_loop_arguments(p)
     add_service_arguments(p)
     return p
 

@@ -24,7 +24,7 @@ from schemas.sim import BaseMove, Scene, SimStatus, Snapshot, SnapshotRequest, S
 from zee import bus
 from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, serve_from_args
+from zee.hal import DEFAULT_RATE_HZ, Hal, JointLimit, Reference, Sensed, add_loop_arguments, serve_from_args
 from zee.model.hand import HandModel
 from zee.model.handinput import HandOptions
 from zee.physics.picture import png_bytes, render, write_picture
@@ -139,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--self-collision", choices=["tips", "all"], default="tips",
                         help="hand-hand contacts: between fingertips only (default, as hal_dummy) or every link pair")
     HandOptions.add_arguments(parser)
+    add_loop_arguments(parser)
     add_service_arguments(parser)
     return parser
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 from zee.cliargs import add_service_arguments, positive
 from zee.errors import ZeeError
-from zee.hal import DEFAULT_WATCHDOG_S, serve_from_args
+from zee.hal import DEFAULT_WATCHDOG_S, add_loop_arguments, serve_from_args
 from zee.model.handinput import HandOptions
 
 from .emulator import _tcp_address
@@ -64,6 +64,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
     p.add_argument("--reactivate", action="store_true", help="activate again after a major gripper fault")
     p.add_argument("--stats", action="store_true", help="print loop statistics as one JSON line on exit")
     p.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    add_loop_arguments(p)
     add_service_arguments(p, device="device")
     return p
 
