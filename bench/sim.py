@@ -8,11 +8,13 @@ sphere) and closing every actuator towards its closed bound, so contacts and cou
    ``rtf`` = simulated time / wall time of that run: the fastest real-time factor the hand can sustain at 1 kHz.
 2. Loop jitter: ``MujocoHal`` on ``HalRunner`` (a real Zenoh session on loopback) at 500 Hz, two physics steps
    per cycle, for ``--seconds``; jitter = |period − 2 ms| from ``HalRunner.stats()``, and the paced real-time
-   factor the HAL measures itself. The floor: the same runner with a HAL whose move() does nothing.
+   factor the HAL measures itself. The floor: the same runner with a HAL whose move() does nothing. Both loops
+   run under ``SCHED_FIFO`` (``--rt-priority``, as ``zee hal-mujoco --rt-priority`` runs on a busy machine; 0
+   turns it off; without root they run at normal priority, and ``rt_priority`` in the output is 0).
 
 Each part runs in this process, one after another. Last line of output: one JSON object with ``rtf_min``,
-``step_us_p99_max``, ``loop_p99_jitter_us`` (the worst hand) and per-hand figures.
-Usage: python bench/sim.py [--steps N] [--seconds S]
+``step_us_p99_max``, ``loop_p99_jitter_us`` (the worst hand), per-hand figures and how loaded the machine was.
+Usage: python bench/sim.py [--steps N] [--seconds S] [--rt-priority N]
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import json
 import logging
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -33,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench._load import MachineLoad  # noqa: E402
 from schemas.sim import Pose, Scene, SceneObject, Shape, Table  # noqa: E402
 from services.hal_mujoco.service import MujocoHal  # noqa: E402
 from zee import bus  # noqa: E402
@@ -40,6 +44,7 @@ from zee.hal import Hal, HalRunner, JointLimit, Reference, Sensed  # noqa: E402
 from zee.hands import bundled  # noqa: E402
 from zee.model.hand import HandModel  # noqa: E402
 from zee.physics.sim import SimHand  # noqa: E402
+from zee.realtime import make_realtime, rt_priority  # noqa: E402
 
 CORPUS = Path(os.environ.get("ZEE_HANDS", ROOT.parent / "shared" / "hands"))
 RATE_HZ = 500.0
@@ -86,21 +91,38 @@ class Idle(Hal):
         pass
 
 
-def loop_jitter(hal: Hal, seconds: float) -> tuple[float, int]:
+def loop_jitter(hal: Hal, seconds: float, priority: int) -> tuple[float, int]:
     config = bus.peer_config([bus.loopback(bus.free_port())])
-    with HalRunner(hal, config=config) as runner:
+    with HalRunner(hal, config=config, rt_priority=priority) as runner:
         time.sleep(seconds)
         stats = runner.stats()
     return stats.jitter_p99_us, stats.overruns
+
+
+def _probe_realtime(priority: int) -> str | None:
+    """Why the loops cannot run under SCHED_FIFO here (asked in a thread of its own), or None."""
+    found: list[str | None] = []
+    probe = threading.Thread(target=lambda: found.append(make_realtime(priority)))
+    probe.start()
+    probe.join()
+    return found[0]
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--seconds", type=float, default=4.0)
+    parser.add_argument("--rt-priority", type=rt_priority, default=10,
+                        help="SCHED_FIFO priority of both HAL loops, the floor's too; 0: normal scheduling "
+                        "(default 10)")
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
-    floor, floor_overruns = loop_jitter(Idle("idle", [JointLimit("j", 0.0, 1.0)], rate_hz=RATE_HZ), args.seconds)
+    load = MachineLoad()
+    why_not = _probe_realtime(args.rt_priority)
+    if why_not:
+        print(f"loops at normal priority: SCHED_FIFO {why_not}", file=sys.stderr)
+    floor, floor_overruns = loop_jitter(Idle("idle", [JointLimit("j", 0.0, 1.0)], rate_hz=RATE_HZ), args.seconds,
+                                        args.rt_priority)
     print(f"floor (no physics): loop p99 jitter {floor:.0f} us, {floor_overruns} overruns", file=sys.stderr)
     per_hand: dict[str, dict[str, Any]] = {}
     for name, (urdf, srdf) in hands().items():
@@ -108,7 +130,7 @@ def main() -> int:
         times, rtf = step_times(model, args.steps)
         hal = MujocoHal(name, model, scene(), rate_hz=RATE_HZ)
         hal.sim.set_reference(model.closed_q)
-        jitter, overruns = loop_jitter(hal, args.seconds)
+        jitter, overruns = loop_jitter(hal, args.seconds, args.rt_priority)
         figures = {"step_us_p50": float(np.percentile(times, 50)), "step_us_p99": float(np.percentile(times, 99)),
                    "rtf": rtf, "paced_rtf": hal.real_time_factor(), "loop_p99_jitter_us": jitter,
                    "loop_overruns": overruns}
@@ -124,8 +146,11 @@ def main() -> int:
         "loop_p99_jitter_us_floor": round(floor, 1),
         "physics_hz": 1000,
         "loop_hz": RATE_HZ,
+        "rt_priority": 0 if why_not else args.rt_priority,  # the loops' SCHED_FIFO priority as run (0: normal)
         "hands": per_hand,
+        **load.report(),
     }
+    print(load.describe(), file=sys.stderr)
     print(json.dumps(summary))
     return 0
 
