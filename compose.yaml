@@ -125,6 +125,9 @@ services:
       - -m
       - services.hal_dummy.service
       - left=/hands/five_finger/five_finger.urdf,/hands/five_finger/five_finger.srdf
+      - --rt-priority
+      - "10"
+    cap_add: [SYS_NICE]  # the HAL loop under SCHED_FIFO, as the commander's control loop
     environment:
       ZEE_MODE: client
       ZEE_CONNECT: tcp/router:7447
@@ -145,6 +148,9 @@ services:
       - -m
       - services.hal_dummy.service
       - right=/hands/three_finger/three_finger.urdf,/hands/three_finger/three_finger.srdf
+      - --rt-priority
+      - "10"
+    cap_add: [SYS_NICE]  # the HAL loop under SCHED_FIFO, as the commander's control loop
     environment:
       ZEE_MODE: client
       ZEE_CONNECT: tcp/router:7447
