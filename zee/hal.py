@@ -57,8 +57,10 @@ __all__ = [
     "LoopStats",
     "Reference",
     "Sensed",
+    "add_loop_arguments",
     "hal_info_key",
     "query_hal_infos",
+    "serve_from_args",
 ]
 
 log = logging.getLogger("zee.hal")
