@@ -53,14 +53,10 @@ def test_the_commanders_rt_priority_option_is_checked(text: str) -> None:
     assert build_parser().parse_args(["--rt-priority", "20"]).rt_priority == 20
 
 
-@pytest.mark.parametrize("module, builder", [
-    ("services.hal_dummy.service", "build_parser"), ("services.hal_heri.service", "build_arg_parser"),
-    ("services.hal_mujoco.service", "build_parser"), ("services.hal_robotiq.service", "build_arg_parser"),
-])
-def test_every_hal_service_takes_a_checked_rt_priority(
-    module: str, builder: str, capsys: pytest.CaptureFixture[str],
-) -> None:
-    parser = getattr(importlib.import_module(module), builder)()
+@pytest.mark.parametrize("module", ["services.hal_dummy.service", "services.hal_heri.service",
+                                    "services.hal_mujoco.service", "services.hal_robotiq.service"])
+def test_every_hal_service_takes_a_checked_rt_priority(module: str, capsys: pytest.CaptureFixture[str]) -> None:
+    parser = importlib.import_module(module).build_parser()
     assert "--rt-priority N" in parser.format_help()
     with pytest.raises(SystemExit):
         parser.parse_args(["--rt-priority", "100"])

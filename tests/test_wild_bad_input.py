@@ -227,7 +227,7 @@ def test_services_take_the_hand_input_options(module: str) -> None:
     import importlib
 
     service = importlib.import_module(module)
-    parser = service.build_parser() if hasattr(service, "build_parser") else service.build_arg_parser()
+    parser = service.build_parser()
     options = HandOptions(("a", "b"), ("x:=1", "y:=two"), "ee")
     hand = [] if module.endswith("hal_heri.service") else ["h=hand.urdf"]
     assert HandOptions.from_args(parser.parse_args([*hand, *options.argv()])) == options

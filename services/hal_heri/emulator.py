@@ -80,7 +80,7 @@ def _positive_ms(text: str) -> float:
     return value
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m services.hal_heri.emulator",
         description="Emulate the XBot2 zmq_io plugin (V3 wire format, V3b services) with HERI II motors.",
@@ -199,7 +199,7 @@ def build_config(args: argparse.Namespace) -> EmulatorConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_arg_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr, format="xbot2-emulator %(levelname)s: %(message)s")
     try:
         core = EmulatorCore(build_config(args))

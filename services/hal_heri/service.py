@@ -53,7 +53,7 @@ def default_hand_dir() -> Path:
 tcp_port = integer_between(1, 65535, "a TCP port")
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     hands = default_hand_dir()
     p = argparse.ArgumentParser(
         prog="python -m services.hal_heri.service",
@@ -119,7 +119,7 @@ def endpoints_from_args(args: argparse.Namespace) -> Endpoints:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_arg_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=args.log_level, stream=sys.stderr, format="%(asctime)s hal_heri %(levelname)s %(message)s"
     )

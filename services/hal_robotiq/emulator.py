@@ -317,7 +317,7 @@ def _tcp_address(text: str) -> tuple[str, int]:
     return host or "127.0.0.1", number
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zee robotiq-emulator",
                                 description="Emulate a Robotiq 2F-85 / 2F-140 on Modbus RTU (a pseudo terminal) "
                                 "and Modbus TCP, slave id 9, with the gripper's register map and behaviour.")
@@ -362,7 +362,7 @@ def _control(emulator: RobotiqEmulator, stop: threading.Event) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_arg_parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, stream=sys.stderr,
                         format="%(asctime)s robotiq-emulator %(levelname)s %(message)s")
     if args.rtu is None and args.tcp is None:

@@ -45,7 +45,7 @@ def default_source(model: str) -> str:
     return f"robotiq_2f85={wild / 'robotiq_2f85/robotiq_description/urdf/robotiq_2f_85_gripper.urdf.xacro'}"
 
 
-def build_arg_parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="zee hal-robotiq", description="HAL of a Robotiq 2F-85 / 2F-140 gripper over "
                                 "Modbus RTU (--port DEVICE or --device DEVICE) or Modbus TCP (--tcp).")
     p.add_argument("hand", nargs="?", metavar="HAND", help="HAND=URDF[,SRDF] (default: the corpus description of "
@@ -70,7 +70,7 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    parser = build_arg_parser()
+    parser = build_parser()
     args = parser.parse_args(argv)
     if (args.device is None) == (args.tcp is None):  # --port DEVICE bypasses the group: check here
         parser.error("give the gripper's link: a serial device (--port DEVICE or --device DEVICE) or --tcp "
