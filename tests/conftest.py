@@ -4,7 +4,9 @@ stacks of services; the tiers are tests/tiers.py's."""
 from __future__ import annotations
 
 import os
+import random
 import signal
+import socket
 import tempfile
 import threading
 import time
@@ -178,6 +180,25 @@ def _session_env(factory: pytest.TempPathFactory, name: str, variable: str) -> I
 @pytest.fixture
 def port() -> int:
     return bus.free_port()
+
+
+@pytest.fixture
+def reusable_port() -> int:
+    """A free loopback port below the kernel's ephemeral range, for a test that closes its listener and binds the
+    port again: in the ephemeral range, any listener on port 0 or outgoing connection of a parallel test may take
+    it in between (the embedded-mesh test once found its seed port taken that way)."""
+    ranges = Path("/proc/sys/net/ipv4/ip_local_port_range")
+    low = int(ranges.read_text().split()[0]) if ranges.exists() else 32768
+    rng = random.Random()
+    for _ in range(1000):
+        candidate = rng.randrange(max(1024, low - 12000), low)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", candidate))
+            except OSError:
+                continue
+        return candidate
+    raise RuntimeError("no free loopback port below the ephemeral range")
 
 
 @pytest.fixture

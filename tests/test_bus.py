@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import os
 import selectors
 import signal
@@ -83,7 +84,10 @@ def test_env_overrides_and_config_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.process
-def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest.MonkeyPatch, port: int) -> None:
+def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(
+    monkeypatch: pytest.MonkeyPatch, reusable_port: int, caplog: pytest.LogCaptureFixture,
+) -> None:
+    port = reusable_port  # closed by the seed and bound again by the next one
     for name in ("ZEE_ZENOH_CONFIG", "ZEE_MODE", "ZEE_CONNECT", "ZEE_LISTEN"):
         monkeypatch.delenv(name, raising=False)
     with ExitStack() as stack:
@@ -104,7 +108,10 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(monkeypatch: pytest
         finally:
             sub.undeclare()
         # The next process takes the free port and the joiners reconnect to it.
-        new_seed = stack.enter_context(bus.open_session(embedded_port=port))
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="zee.bus"):
+            new_seed = stack.enter_context(bus.open_session(embedded_port=port))
+        assert f"this process is the seed on {bus.loopback(port)}" in caplog.text  # not a joiner of someone else
         # Joiners retry a lost endpoint with Zenoh's back-off (1 s doubling to 4 s): two periods and a handshake.
         assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=12.0)
 
