@@ -24,7 +24,6 @@ import json
 import logging
 import os
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -44,7 +43,7 @@ from zee.hal import Hal, HalRunner, JointLimit, Reference, Sensed  # noqa: E402
 from zee.hands import bundled  # noqa: E402
 from zee.model.hand import HandModel  # noqa: E402
 from zee.physics.sim import SimHand  # noqa: E402
-from zee.realtime import make_realtime, rt_priority  # noqa: E402
+from zee.realtime import realtime_refused, rt_priority  # noqa: E402
 
 CORPUS = Path(os.environ.get("ZEE_HANDS", ROOT.parent / "shared" / "hands"))
 RATE_HZ = 500.0
@@ -99,15 +98,6 @@ def loop_jitter(hal: Hal, seconds: float, priority: int) -> tuple[float, int]:
     return stats.jitter_p99_us, stats.overruns
 
 
-def _probe_realtime(priority: int) -> str | None:
-    """Why the loops cannot run under SCHED_FIFO here (asked in a thread of its own), or None."""
-    found: list[str | None] = []
-    probe = threading.Thread(target=lambda: found.append(make_realtime(priority)))
-    probe.start()
-    probe.join()
-    return found[0]
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
@@ -118,7 +108,7 @@ def main() -> int:
     args = parser.parse_args()
     logging.basicConfig(level=logging.ERROR)
     load = MachineLoad()
-    why_not = _probe_realtime(args.rt_priority)
+    why_not = realtime_refused(args.rt_priority)
     if why_not:
         print(f"loops at normal priority: SCHED_FIFO {why_not}", file=sys.stderr)
     floor, floor_overruns = loop_jitter(Idle("idle", [JointLimit("j", 0.0, 1.0)], rate_hz=RATE_HZ), args.seconds,

@@ -16,7 +16,7 @@ from zee import bus
 from zee.hal import HalRunner, Sensed
 from zee.hands import bundled
 from zee.model.hand import HandModel
-from zee.realtime import make_realtime, rt_priority
+from zee.realtime import make_realtime, realtime_refused, rt_priority
 
 
 def test_priority_zero_asks_nothing_and_out_of_range_is_refused() -> None:
@@ -42,6 +42,8 @@ def test_a_thread_runs_under_sched_fifo_or_says_why_not() -> None:
     else:  # an unprivileged run: the thread stays at normal priority, and the reason names the need
         assert policy == os.SCHED_OTHER and "CAP_SYS_NICE" in why_not
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # only that thread changed
+    assert realtime_refused(5) == why_not  # the same answer, asked without changing the caller
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
 @pytest.mark.parametrize("text", ["-1", "100", "ten", "1.5"])
@@ -75,11 +77,8 @@ def test_a_hal_runs_its_loop_under_sched_fifo_when_asked(port: int) -> None:
     hal = PolicyHal("gripper", HandModel(*bundled()["parallel_gripper"]))
     with HalRunner(hal, config=bus.peer_config([bus.loopback(port)]), rt_priority=5) as runner:
         assert eventually(lambda: runner.cycles > 3)
-    permitted: list[bool] = []  # whether this run may ask at all (root or CAP_SYS_NICE)
-    probe = threading.Thread(target=lambda: permitted.append(make_realtime(5) is None))
-    probe.start()
-    probe.join()
-    assert policies == ({os.SCHED_FIFO} if permitted[0] else {os.SCHED_OTHER})
+    permitted = realtime_refused(5) is None  # whether this run may ask at all (root or CAP_SYS_NICE)
+    assert policies == ({os.SCHED_FIFO} if permitted else {os.SCHED_OTHER})
     assert os.sched_getscheduler(0) == os.SCHED_OTHER  # the loop's thread only
 
 

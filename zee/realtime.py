@@ -15,10 +15,12 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import threading
 
 from zee.cliargs import integer_between
 
-__all__ = ["MAX_PRIORITY", "add_rt_priority_argument", "enter_realtime", "make_realtime", "rt_priority"]
+__all__ = ["MAX_PRIORITY", "add_rt_priority_argument", "enter_realtime", "make_realtime", "realtime_refused",
+           "rt_priority"]
 
 MAX_PRIORITY = 99
 
@@ -42,6 +44,16 @@ def make_realtime(priority: int) -> str | None:
     except OSError as e:
         return str(e)
     return None
+
+
+def realtime_refused(priority: int) -> str | None:
+    """Why a thread here could not run under ``SCHED_FIFO`` at ``priority``, or None: asked by a thread of its own,
+    which then ends, so the caller's scheduling is left as it is."""
+    answer: list[str | None] = []
+    probe = threading.Thread(target=lambda: answer.append(make_realtime(priority)))
+    probe.start()
+    probe.join()
+    return answer[0]
 
 
 def enter_realtime(priority: int, loop: str, log: logging.Logger) -> None:
