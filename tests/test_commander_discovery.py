@@ -10,7 +10,7 @@ import pytest
 import zenoh
 from conftest import eventually, extraction, load_hand
 
-from services.commander.service import CommanderService
+from services.commander.service import CommanderService, HandSlot, group_by_link
 from zee import bus
 
 pytestmark = pytest.mark.process
@@ -45,3 +45,35 @@ def test_a_description_whose_latched_samples_never_came_is_asked_from_the_extrac
             commander.close()
             for item in declared:
                 item.undeclare()
+
+
+class LearntWhileRead(HandSlot):
+    """A slot whose HAL's session (hal/info, answered on another thread) is learnt right after its link is
+    first read: what the control loop met in CI, a KeyError that killed it."""
+
+    def __getattribute__(self, name: str) -> object:
+        value = super().__getattribute__(name)
+        if name == "link" and value == "":
+            object.__setattr__(self, "link", "hal-session")
+        return value
+
+
+def test_hands_are_grouped_by_the_link_they_had_when_read_once() -> None:
+    slots = [LearntWhileRead("a"), HandSlot("b", link="s1"), LearntWhileRead("c"), HandSlot("d", link="s1")]
+    groups = group_by_link(slots)
+    assert list(groups) == ["a", "s1", "c"]
+    assert [s.hand for group in groups.values() for s in group] == ["a", "b", "d", "c"]
+
+
+def test_a_control_loop_that_fails_halts_the_commander_with_the_reason(monkeypatch: pytest.MonkeyPatch) -> None:
+    def broken(_self: CommanderService) -> list[HandSlot]:
+        raise KeyError("hal-session")
+
+    monkeypatch.setattr(CommanderService, "_tick_order", broken)
+    with bus.open_session(bus.peer_config([bus.loopback(bus.free_port())])) as session:
+        commander = CommanderService(session, bus.KeySpace())
+        try:
+            assert commander.halt.wait(10), "the commander went on without its control loop"
+            assert commander.failure == "control loop failed (KeyError: 'hal-session')"
+        finally:
+            commander.close()

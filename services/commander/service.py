@@ -16,6 +16,8 @@ failure inside one hand's controller aborts that hand's goal and leaves the othe
 restarted after a crash ends the goals its predecessor had accepted (see ``journal.py``). A loss of the HAL's
 token right after this commander itself stalled (its own process or host not scheduled) is not taken for a
 lost HAL until the HAL stays silent for RECOVERY_S: the links drop and come back when a process resumes.
+A defect in the control loop itself ends the process (exit 1, every running goal aborted with the reason)
+rather than leave the hands unticked while goals are still accepted.
 """
 
 from __future__ import annotations
@@ -107,6 +109,15 @@ class HandSlot:
         return now - self.controller.measured_at > max(STALE_S, STALE_PERIODS * self.period_ns / 1e9)
 
 
+def group_by_link(slots: list[HandSlot]) -> dict[str, list[HandSlot]]:
+    """Hands by the HAL process serving them (its session; the hand itself while unknown), in order of first
+    appearance. Each slot's link is read once: a hal/info reply may change it meanwhile."""
+    groups: dict[str, list[HandSlot]] = {}
+    for slot in slots:
+        groups.setdefault(slot.link or slot.hand, []).append(slot)
+    return groups
+
+
 class CommanderService:
     def __init__(self, session: zenoh.Session, space: bus.KeySpace | None = None,
                  default_rate_hz: float = DEFAULT_RATE_HZ, rt_priority: int = 0,
@@ -120,6 +131,8 @@ class CommanderService:
         self._describing: set[str] = set()  # hands whose description is being fetched (_watch_description)
         self._declared: list[object] = []
         self._stop = threading.Event()
+        self.halt = threading.Event()  # the process must exit (set when the control loop died, or by a signal)
+        self.failure: str | None = None
         self._wake = threading.Event()  # a hand became ready: re-plan the next tick
         self._order_changed = True  # the tick order (hands grouped by link) must be recomputed
         self._by_state_key: dict[str, HandSlot] = {}  # zee/<hand>/state -> its slot, for the state reader
@@ -336,11 +349,9 @@ class CommanderService:
     def _tick_order(self) -> list[HandSlot]:
         """The ready hands, those of one HAL process together (in the order they became known)."""
         slots = [s for s in list(self.slots.values()) if s.controller is not None]
-        first: dict[str, int] = {}
-        for k, s in enumerate(slots):
-            first.setdefault(s.link or s.hand, k)
-        log.info("ticking %d hands served by %d HAL processes", len(slots), len(first))
-        return sorted(slots, key=lambda s: first[s.link or s.hand])
+        by_link = group_by_link(slots)
+        log.info("ticking %d hands served by %d HAL processes", len(slots), len(by_link))
+        return [slot for group in by_link.values() for slot in group]
 
     def _control_loop(self) -> None:
         """When a tick is due: read the states that came, then step every due hand in a fixed order.
@@ -352,6 +363,14 @@ class CommanderService:
         from a pose one period old: a hand holding an object was seen pulled back into a stall.)
         """
         enter_realtime(self.rt_priority, "control loop", log)
+        try:
+            self._tick_until_stopped()
+        except Exception as exc:  # a defect: hands must not go unticked while goals are still accepted
+            log.critical("the control loop failed, the commander stops", exc_info=True)
+            self.failure = f"control loop failed ({type(exc).__name__}: {exc})"
+            self.halt.set()
+
+    def _tick_until_stopped(self) -> None:
         slots: list[HandSlot] = []
         while not self._stop.is_set():
             self._beat()
@@ -378,8 +397,9 @@ class CommanderService:
             self.states.drain_latest(self._observe)
             # Beat again: a stall since the loop's top (a SIGSTOP there, say) must not pass for silent HALs.
             ticks = self._step(due, self._beat())
+            links = [slot.link for slot, _ in ticks]  # read once: hal/info may change one meanwhile
             for k, (slot, tick) in enumerate(ticks):
-                last_of_link = k + 1 == len(ticks) or not slot.link or ticks[k + 1][0].link != slot.link
+                last_of_link = k + 1 == len(ticks) or not links[k] or links[k + 1] != links[k]
                 with slot.lock:
                     self._emit(slot, tick, flush=last_of_link)
 
@@ -609,7 +629,8 @@ class CommanderService:
         self._loop.join(timeout=2.0)
         for slot in list(self.slots.values()):  # a clean stop ends its goals itself
             with slot.lock:
-                result = slot.controller.abort("commander stopped", time.monotonic()) if slot.controller else None
+                reason = self.failure or "commander stopped"
+                result = slot.controller.abort(reason, time.monotonic()) if slot.controller else None
                 if result is not None:
                     self._publish_result(slot, result)
         self.presence.close()
@@ -659,10 +680,10 @@ def main(argv: list[str] | None = None) -> int:
         journal = Journal(args.journal or default_path(space.base))
         service = CommanderService(session, space, args.default_rate, args.rt_priority, journal)
         try:
-            bus.run_until_signal()
+            bus.run_until_signal(service.halt)
         finally:
             service.close()
-    return 0
+    return 1 if service.failure else 0
 
 
 if __name__ == "__main__":
