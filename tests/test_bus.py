@@ -7,6 +7,7 @@ import logging
 import os
 import selectors
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -114,6 +115,30 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(
         assert f"this process is the seed on {bus.loopback(port)}" in caplog.text  # not a joiner of someone else
         # Joiners retry a lost endpoint with Zenoh's back-off (1 s doubling to 4 s): two periods and a handshake.
         assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=12.0)
+
+
+@pytest.mark.process
+def test_an_embedded_joiner_whose_seed_port_speaks_no_zenoh_says_it_is_alone(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
+) -> None:
+    for name in ("ZEE_ZENOH_CONFIG", "ZEE_MODE", "ZEE_CONNECT", "ZEE_LISTEN"):
+        monkeypatch.delenv(name, raising=False)
+    with socket.socket() as squatter, ExitStack() as stack, caplog.at_level(logging.INFO, logger="zee.bus"):
+        squatter.bind((bus.LOCALHOST, 0))  # a program that is not zee holds the port
+        squatter.listen()
+        taken = squatter.getsockname()[1]
+        seed_port = bus.free_port()
+        stack.enter_context(bus.open_session(embedded_port=seed_port))  # a real mesh beside it
+        stack.enter_context(bus.open_session(embedded_port=seed_port))
+        stack.enter_context(bus.open_session(embedded_port=taken))
+        def alone() -> list[str]:
+            return [r.getMessage() for r in caplog.records if "this process is alone" in r.getMessage()]
+
+        assert eventually(lambda: bool(alone()), timeout=bus.JOIN_WAIT_S + 10), caplog.text
+        # Only the joiner of the squatted port: the real seed's joiner was linked in time (it opened first).
+        assert alone() == [f"embedded mesh: nothing on {bus.loopback(taken)} answered as a zee seed within "
+                           f"{bus.JOIN_WAIT_S:g} s (a program that is not zee holds the port, or a mesh with other "
+                           "credentials): this process is alone; choose another port with --port N"]
 
 
 @pytest.mark.process

@@ -23,6 +23,8 @@ import logging
 import os
 import re
 import socket
+import threading
+import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any, Literal
@@ -39,6 +41,7 @@ DEFAULT_PORT = 7447  # Zenoh's well-known port: the embedded seed peer listens h
 # figures in deploy/README.md, "Choosing the lease").
 DEFAULT_LEASE_MS = 1500
 LOCALHOST = "127.0.0.1"
+JOIN_WAIT_S = 5.0  # an embedded joiner linked to nobody after this says so
 
 ENV_CONFIG = "ZEE_ZENOH_CONFIG"
 ENV_MODE = "ZEE_MODE"
@@ -219,7 +222,29 @@ def _open(config: Mapping[str, Any] | zenoh.Config | None, embedded_port: int) -
         if "Address already in use" not in str(e):
             raise
     # Someone else is the seed: join it (the link comes up within milliseconds, or is retried).
-    return _zopen(zenoh.Config.from_json5(json.dumps(embedded_config(embedded_port, seed=False))))
+    session = _zopen(zenoh.Config.from_json5(json.dumps(embedded_config(embedded_port, seed=False))))
+    _warn_if_alone(session, loopback(embedded_port))
+    return session
+
+
+def _warn_if_alone(session: zenoh.Session, seed: str, wait_s: float = JOIN_WAIT_S) -> None:
+    """Say so if the seed's port took this joiner nowhere: held by a program that speaks no Zenoh, or by a
+    mesh that refuses this installation's credentials. The session would otherwise wait alone in silence."""
+
+    def check() -> None:
+        end = time.monotonic() + wait_s
+        try:
+            while time.monotonic() < end:
+                if session.info.peers_zid() or session.info.routers_zid():
+                    return
+                time.sleep(0.1)
+        except zenoh.ZError:
+            return  # closed meanwhile: a short command that is done
+        log.warning("embedded mesh: nothing on %s answered as a zee seed within %g s (a program that is not "
+                    "zee holds the port, or a mesh with other credentials): this process is alone; choose "
+                    "another port with --port N", seed, wait_s)
+
+    threading.Thread(target=check, name="zee-join-check", daemon=True).start()
 
 
 @contextmanager
