@@ -7,6 +7,8 @@ that is killed and started again on the same port is rejoined by every service o
 from __future__ import annotations
 
 import json
+import os
+import socket
 import subprocess
 import sys
 import threading
@@ -170,12 +172,27 @@ def test_ls_and_health_commands(cluster: Fleet) -> None:
     connect = ["--connect", cluster.router.endpoint]
     ls = subprocess.run([*base, "ls", "--json", "--window", "0.5", *connect], capture_output=True, timeout=30)
     assert ls.returncode == 0, ls.stderr
+    assert b"no other zee process" not in ls.stderr
     rows = json.loads(ls.stdout)
     assert [(r["hand"], r["hal_kind"], r["commander"]) for r in rows] == [("left", "dummy", True),
                                                                           ("right", "dummy", True)]
     healthy = subprocess.run([*base, "health", "--service", "hal", "--hand", "left", *connect], timeout=30)
     missing = subprocess.run([*base, "health", "--service", "hal", "--hand", "nobody", *connect], timeout=30)
     assert (healthy.returncode, missing.returncode) == (0, 1)
+
+
+def test_ls_says_when_it_found_nobody_to_ask() -> None:
+    with socket.socket() as squatter:  # the mesh's port held by a program that is not zee
+        squatter.bind((bus.LOCALHOST, 0))
+        squatter.listen()
+        port = squatter.getsockname()[1]
+        session_env = (bus.ENV_CONFIG, bus.ENV_MODE, bus.ENV_CONNECT, bus.ENV_LISTEN)
+        env = {k: v for k, v in os.environ.items() if k not in session_env}  # the embedded mesh
+        ls = subprocess.run([sys.executable, "-m", "zee.fleet", "ls", "--window", "0.3", "--port", str(port)],
+                            capture_output=True, text=True, env=env, timeout=60)
+    assert ls.returncode == 0, ls.stderr
+    assert "0 hands alive" in ls.stdout
+    assert f"zee ls: no other zee process linked at endpoint {bus.loopback(port)}: is `zee up` running?" in ls.stderr
 
 
 def test_router_restart_services_reconnect_by_themselves(cluster: Fleet, session: zenoh.Session) -> None:
