@@ -130,11 +130,16 @@ def test_an_embedded_joiner_whose_seed_port_speaks_no_zenoh_says_it_is_alone(
         seed_port = bus.free_port()
         stack.enter_context(bus.open_session(embedded_port=seed_port))  # a real mesh beside it
         stack.enter_context(bus.open_session(embedded_port=seed_port))
+        with bus.open_session(embedded_port=taken):
+            pass  # closed at once: a short command, which must not be said alone afterwards
+        opened = time.monotonic()
         stack.enter_context(bus.open_session(embedded_port=taken))
+
         def alone() -> list[str]:
             return [r.getMessage() for r in caplog.records if "this process is alone" in r.getMessage()]
 
         assert eventually(lambda: bool(alone()), timeout=bus.JOIN_WAIT_S + 10), caplog.text
+        time.sleep(max(opened + bus.JOIN_WAIT_S + 2 - time.monotonic(), 0))  # a word of the closed one came first
         # Only the joiner of the squatted port: the real seed's joiner was linked in time (it opened first).
         assert alone() == [f"embedded mesh: nothing on {bus.loopback(taken)} answered as a zee seed within "
                            f"{bus.JOIN_WAIT_S:g} s (a program that is not zee holds the port, or a mesh with other "

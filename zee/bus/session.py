@@ -233,13 +233,14 @@ def _warn_if_alone(session: zenoh.Session, seed: str, wait_s: float = JOIN_WAIT_
 
     def check() -> None:
         end = time.monotonic() + wait_s
-        try:
-            while time.monotonic() < end:
-                if session.info.peers_zid() or session.info.routers_zid():
-                    return
-                time.sleep(0.1)
-        except zenoh.ZError:
-            return  # closed meanwhile: a short command that is done
+        while time.monotonic() < end:
+            if session.is_closed():  # a short command that is done (a closed session lists no peers)
+                return
+            if session.info.peers_zid() or session.info.routers_zid():
+                return
+            time.sleep(0.1)
+        if session.is_closed():
+            return
         log.warning("embedded mesh: nothing on %s answered as a zee seed within %g s (a program that is not "
                     "zee holds the port, or a mesh with other credentials): this process is alone; choose "
                     "another port with --port N", seed, wait_s)
