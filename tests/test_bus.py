@@ -113,8 +113,14 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(
         with caplog.at_level(logging.INFO, logger="zee.bus"):
             new_seed = stack.enter_context(bus.open_session(embedded_port=port))
         assert f"this process is the seed on {bus.loopback(port)}" in caplog.text  # not a joiner of someone else
-        # Joiners retry a lost endpoint with Zenoh's back-off (1 s doubling to 4 s): two periods and a handshake.
-        assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=12.0)
+        # Joiners retry a lost endpoint with Zenoh's back-off (1 s doubling to 4 s): alone it takes ~0.7 s, but the
+        # whole suite on 2 workers twice in ~20 runs (q3, and r2 of the tenth session) saw no link within 12 s; what
+        # each session sees is in the message, to tell next time whether the joiners or the seed did not link.
+        def links() -> dict[str, list[str]]:
+            return {name: sorted(str(z)[:8] for z in s.info.peers_zid())
+                    for name, s in (("new seed", new_seed), ("b", b), ("c", c))}
+
+        assert eventually(lambda: len(new_seed.info.peers_zid()) == 2, timeout=30.0), links()
 
 
 @pytest.mark.process
