@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import handtext
 import msgspec
 import pytest
 from conftest import tiered
@@ -46,6 +47,54 @@ def test_panda_is_its_two_fingers_and_never_its_arm(name: str) -> None:
     info = hand.info()
     assert {j.name for j in info.joints if j.kind == "outside"} == set(PANDA_ARM)
     assert not set(info.actuated) & set(PANDA_ARM)
+
+
+@pytest.mark.parametrize("name", ["panda", "panda_no_srdf"])
+def test_panda_opens_with_its_fingers_apart_and_closes_them(name: str) -> None:
+    """Zero, the default open value, is the Panda's fingers touching: without the SRDF's open state the finger
+    joint opens at its other limit, so closing brings the fingers together, as with the SRDF."""
+    hand = wild_model(name)
+    finger = hand.joint["panda_finger_joint1"]
+    assert (finger.open, finger.closed) == ((0.035, 0.0) if name == "panda" else (0.04, 0.0))
+    assert hand.joint["panda_finger_joint2"].open == finger.open  # its mimic follows
+    assert set(hand.opened_apart) == (set() if name == "panda" else {"panda_finger_joint1"})
+    (pinch,) = kinds(name, PinchTight)
+    assert pinch.open_distance > 0.06  # apart at open, by about twice the opening
+    assert 0.0 <= pinch.targets["panda_finger_joint1"] < 0.001  # the fingers meet near their closed limit
+    (single,) = kinds(name, SingleJointMultipleTips)
+    assert single.targets == {"panda_finger_joint1": 0.0}
+
+
+# The tests' tiny gripper made Franka-like: at 0 its jaws touch (faces at x = 0), and they open outwards.
+JAWS_TOUCH_AT_ZERO = handtext.URDF
+for side in ("-", ""):
+    JAWS_TOUCH_AT_ZERO = JAWS_TOUCH_AT_ZERO.replace(f'xyz="{side}0.02 0 0.005"/><axis xyz="1 0 0"',
+                                                    f'xyz="{side}0.0025 0 0.005"/><axis xyz="-1 0 0"')
+OPEN_AT_ZERO = handtext.SRDF.replace(
+    "<end_effector",
+    '<group_state name="open" group="fingers"><joint name="left_joint" value="0"/></group_state>\n  <end_effector')
+
+
+def test_jaws_touching_at_zero_open_at_their_other_limit(tmp_path: Path) -> None:
+    hand = HandModel(*handtext.write_hand(tmp_path, JAWS_TOUCH_AT_ZERO))
+    assert (hand.joint["left_joint"].open, hand.joint["left_joint"].closed) == (0.02, 0.0)
+    assert hand.joint["right_joint"].open == -0.02  # the mimic follows its leader
+    assert list(hand.opened_apart) == ["left_joint"]
+    assert "at 0 the tips of left_finger and right_finger touch" in hand.opened_apart["left_joint"]
+    (pinch,) = [a for a in extract(hand).catalog.actions if isinstance(a, PinchTight)]
+    assert pinch.open_distance == pytest.approx(0.04, abs=1e-6)
+    assert 0.0 <= pinch.targets["left_joint"] < 1e-3
+
+
+def test_an_srdf_open_state_wins_over_touching_jaws(tmp_path: Path) -> None:
+    hand = HandModel(*handtext.write_hand(tmp_path, JAWS_TOUCH_AT_ZERO, OPEN_AT_ZERO))
+    assert hand.joint["left_joint"].open == 0.0 and not hand.opened_apart
+
+
+def test_jaws_that_touch_at_both_limits_are_left_as_described(tmp_path: Path) -> None:
+    always = JAWS_TOUCH_AT_ZERO.replace('box size="0.005 0.01 0.04"', 'box size="0.05 0.01 0.04"')
+    hand = HandModel(*handtext.write_hand(tmp_path, always))
+    assert hand.joint["left_joint"].open == 0.0 and not hand.opened_apart
 
 
 def test_panda_srdf_hand_group_gets_its_fingers_inferred() -> None:

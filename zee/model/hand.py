@@ -23,6 +23,7 @@ import coal
 import numpy as np
 import pinocchio as pin
 
+from schemas.catalog import DEFAULT_CONTACT_TOLERANCE as TOUCHING  # tips this close touch
 from schemas.hand import (
     DEFAULT_EFFORT,
     DEFAULT_VELOCITY,
@@ -213,6 +214,8 @@ class HandModel:
         self.fingers = self._build_fingers(self.choice.fingers, srdf_model)
         self.finger = {f.name: f for f in self.fingers}
         self.joint_tips = self._build_joint_tips()
+        given = set(srdf_model.group_states.get(open_state, {})) if srdf_model is not None else set()
+        self.opened_apart = self._open_tips_apart(given)
         self.collision_pairs = self._collision_pairs(srdf_model)
         if srdf_text is None:
             srdf_text = write_srdf(self)
@@ -431,6 +434,56 @@ class HandModel:
             a: tuple(f.name for f in self.fingers if movers[a] & set(self._tip_ancestors[f.name]))
             for a in self.actuated
         }
+
+    def _open_tips_apart(self, given: set[str]) -> dict[str, str]:
+        """Zero clamped is no open pose where two fingertips touch there (a Franka hand's fingers at 0 m, with
+        no SRDF open state): the joints that move them and have no open value in the SRDF open at their other
+        limit instead, kept only if the tips are apart there. Returns why, per joint moved."""
+        moved: dict[str, str] = {}
+        placed = pin.GeometryData(self.geom)
+        for a, b in ((a, b) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]):
+            joints = [n for n in self.tips_of([a.name, b.name]) if n not in given and n not in moved]
+            if not (a.geometries and b.geometries and joints) or self._tip_gap(a, b, placed) > TOUCHING:
+                continue
+            before = {n: self.joint[n].open for n in joints}
+            self._set_open({n: self.joint[n].closed for n in joints})
+            if self._tip_gap(a, b, placed) <= TOUCHING:
+                self._set_open(before)  # apart nowhere: a hand closed by design, left as described
+                continue
+            for n in joints:
+                moved[n] = (f"opens at {self.joint[n].open:g} (its other limit): at {before[n]:g} the tips of "
+                            f"{a.name} and {b.name} touch, and no SRDF open state says otherwise")
+            log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {moved[n]}" for n in joints))
+        return moved
+
+    def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData) -> float:
+        """Distance between the tips of two fingers at the open pose (≤ 0: touching or overlapping)."""
+        q = self.pin_configuration(self.full_positions(self.open_q))
+        pin.updateGeometryPlacements(self.model, self.data, self.geom, placed, q)
+        objects, request = self.geom.geometryObjects, coal.DistanceRequest()
+
+        def gap(i: int, j: int) -> float:
+            result = coal.DistanceResult()
+            coal.distance(objects[i].geometry, coal.Transform3s(placed.oMg[i].rotation, placed.oMg[i].translation),
+                          objects[j].geometry, coal.Transform3s(placed.oMg[j].rotation, placed.oMg[j].translation),
+                          request, result)
+            return float(result.min_distance)
+
+        return min(gap(i, j) for i in a.geometries for j in b.geometries)
+
+    def _set_open(self, values: dict[str, float]) -> None:
+        """New open values for actuated joints; their mimic followers follow."""
+        joints = []
+        for j in self.joints:
+            if j.name in values:
+                j = Joint(**{**j.__dict__, "open": values[j.name]})
+            elif j.coupling is not None and j.coupling.leader in values:
+                j = Joint(**{**j.__dict__, "open": j.coupling.value(values[j.coupling.leader])})
+            joints.append(j)
+        self.joints = joints
+        self.joint = {j.name: j for j in joints}
+        self.open_q = np.array([self.joint[n].open for n in self.actuated])
+        self.closed_q = np.array([self.joint[n].closed for n in self.actuated])
 
     def _collision_pairs(self, srdf: Srdf | None) -> list[tuple[int, int]]:
         """All geometry pairs with a hand link, except same or adjacent bodies (adjacent across links without

@@ -36,6 +36,7 @@ def write_srdf(hand: HandModel) -> str:
     lines.append(f"  <group name={quoteattr(group)}>")
     lines += [f"    <group name={quoteattr(f.name)}/>" for f in hand.fingers]
     lines.append("  </group>")
+    lines += ["  " + _comment(f"{joint} {why}") for joint, why in hand.opened_apart.items()]
     lines.append(f"  <group_state name=\"open\" group={quoteattr(group)}>")
     lines += [f"    <joint name={quoteattr(n)} value={quoteattr(repr(hand.joint[n].open))}/>" for n in hand.actuated]
     lines.append("  </group_state>")
