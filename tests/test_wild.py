@@ -97,6 +97,17 @@ def test_jaws_that_touch_at_both_limits_are_left_as_described(tmp_path: Path) ->
     assert hand.joint["left_joint"].open == 0.0 and not hand.opened_apart
 
 
+def test_an_srdf_of_macros_that_nothing_calls_is_named_as_such(tmp_path: Path) -> None:
+    urdf, _ = handtext.write_hand(tmp_path)
+    macros = tmp_path / "hand.srdf.xacro"
+    macros.write_text('<robot xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:macro name="hand_srdf" params="">'
+                      '<group name="hand"><link name="palm"/></group></xacro:macro></robot>')
+    hand = HandModel(urdf, macros)
+    assert hand.choice.reason == ("no group at all (a file of xacro macros that nothing calls?): fingers inferred "
+                                  "from the URDF")
+    assert [f.name for f in hand.fingers] == [f.name for f in HandModel(urdf).fingers]
+
+
 def test_panda_srdf_hand_group_gets_its_fingers_inferred() -> None:
     hand = wild_model("panda")
     assert hand.choice.end_effector == "hand"

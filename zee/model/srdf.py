@@ -195,8 +195,12 @@ class Srdf:
                               f"no <end_effector>; the chain groups {names} carry the hand (an arm or a wrist): "
                               f"fingers inferred below '{start}'", inference.dropped)
         inference = tree.infer()
+        # An SRDF of no group at all is most often a xacro file of macros that nothing calls (franka_description's
+        # franka_hand.srdf.xacro): say so, as its open state and disabled pairs are then missing too.
+        what = ("no group at all (a file of xacro macros that nothing calls?)" if not self.groups
+                else "no <end_effector> and no chain group")
         return HandChoice(inference.fingers, None, None, inference.palm,
-                          "no <end_effector> and no chain group: fingers inferred from the URDF", inference.dropped)
+                          f"{what}: fingers inferred from the URDF", inference.dropped)
 
     def choose(self, tree: KinTree, wanted: str | None = None) -> HandChoice:
         """The hand's fingers from this SRDF (see the module docstring)."""
