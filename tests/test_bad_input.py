@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from handtext import SRDF, URDF, write_hand
+from handtext import SRDF, URDF, box_stl, write_hand
 
 from zee import errors
 from zee.model.hand import HandModel
@@ -43,6 +43,39 @@ def test_bad_description_raises_typed_error(case: str, tmp_path: Path) -> None:
         HandModel(*write_hand(tmp_path, urdf, srdf))
     assert text in str(info.value)
     assert info.value.file is not None
+
+
+TIP_MESH = '<mesh filename="tip.stl"/>'
+
+
+@pytest.mark.parametrize(("content", "says"), [
+    (b"", "is empty"),
+    (b"version https://git-lfs.github.com/spec/v1\noid sha256:4d7a\nsize 68684\n",
+     "is a Git LFS pointer, not the mesh: run `git lfs pull` in its repository"),
+])
+def test_a_mesh_file_without_a_mesh_inside_says_why(content: bytes, says: str, tmp_path: Path) -> None:
+    """A checkout without `git lfs pull` leaves pointer files where the meshes should be: Pinocchio's own
+    error ("File is empty", or a parse failure) did not say so."""
+    (tmp_path / "tip.stl").write_bytes(content)
+    with pytest.raises(errors.MissingMesh) as info:
+        HandModel(*write_hand(tmp_path, URDF.replace('<box size="0.005 0.01 0.04"/>', TIP_MESH, 1), SRDF))
+    assert f"mesh file 'tip.stl' ({tmp_path / 'tip.stl'}) {says}" in str(info.value)
+
+
+def test_an_absolute_mesh_path_of_another_machine_is_found_in_its_package_here(tmp_path: Path) -> None:
+    """A URDF generated elsewhere names meshes where that machine installed them (ROS's
+    `install/<pkg>/share/<pkg>/...`); the package found here holds them under the same path."""
+    package = tmp_path / "src" / "tiny_description"
+    (package / "meshes").mkdir(parents=True)
+    (package / "package.xml").write_text("<package format='3'><name>tiny_description</name></package>")
+    (package / "meshes" / "tip.stl").write_text(box_stl((0.005, 0.01, 0.04)))
+    elsewhere = "file:///home/someone/ws/install/tiny_description/share/tiny_description/meshes/tip.stl"
+    urdf = URDF.replace('<box size="0.005 0.01 0.04"/>', f'<mesh filename="{elsewhere}"/>', 1)
+    hand = HandModel(*write_hand(package, urdf, SRDF))
+    assert [g.meshPath for g in hand.geom.geometryObjects if g.meshPath.endswith(".stl")] == [
+        str(package / "meshes" / "tip.stl")]
+    with pytest.raises(errors.MissingMesh, match="not found"):  # not there either: the path as written
+        HandModel(*write_hand(package, urdf.replace("meshes/tip.stl", "meshes/gone.stl"), SRDF))
 
 
 def test_no_actuated_joint_is_its_own_error(tmp_path: Path) -> None:

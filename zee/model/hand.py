@@ -265,6 +265,9 @@ class HandModel:
                 path = find_mesh(filename, base, packages, self.urdf_path, doc.line(mesh), where)
                 if path is None:
                     raise MissingMesh(f"mesh file '{filename}' not found", self.urdf_path, doc.line(mesh), where)
+                if (absent := _no_mesh_inside(path)) is not None:
+                    raise MissingMesh(f"mesh file '{filename}' ({path}) {absent}", self.urdf_path, doc.line(mesh),
+                                      where)
                 total += limits.check_mesh(path, self.urdf_path, doc.line(mesh), where)
                 limits.MESH_TOTAL_BYTES.check(total, self.urdf_path, doc.line(mesh), where)
                 mesh.set("filename", str(path))
@@ -672,6 +675,17 @@ def _float(element: ET.Element, attr: str, doc: XmlDocument, default: float | No
     return value
 
 
+def _no_mesh_inside(path: Path) -> str | None:
+    """Why a mesh file that exists holds no mesh (empty, or a Git LFS pointer never fetched), or None."""
+    with path.open("rb") as f:
+        head = f.read(64)
+    if not head:
+        return "is empty"
+    if head.startswith(b"version https://git-lfs.github.com/spec/"):
+        return "is a Git LFS pointer, not the mesh: run `git lfs pull` in its repository"
+    return None
+
+
 def find_mesh(
     filename: str, base: Path, packages: PackageIndex, urdf: Path, line: int | None, where: str
 ) -> Path | None:
@@ -685,4 +699,14 @@ def find_mesh(
         path = Path(filename[len("file://"):])
     else:
         path = Path(filename) if Path(filename).is_absolute() else base / filename
-    return path if path.is_file() else None
+    if path.is_file():
+        return path
+    # A URDF generated on another machine names its meshes where that machine installed them, in ROS's layout
+    # (`.../install/<package>/share/<package>/<rest>`): the package found here has them under the same <rest>.
+    parts = path.parts
+    if path.is_absolute() and "share" in parts[:-2]:
+        k = len(parts) - 1 - parts[::-1].index("share", 2)
+        directory = packages.find(parts[k + 1], urdf)
+        if directory is not None and (moved := directory.joinpath(*parts[k + 2:])).is_file():
+            return moved
+    return None
