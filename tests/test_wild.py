@@ -80,7 +80,7 @@ def test_jaws_touching_at_zero_open_at_their_other_limit(tmp_path: Path) -> None
     assert (hand.joint["left_joint"].open, hand.joint["left_joint"].closed) == (0.02, 0.0)
     assert hand.joint["right_joint"].open == -0.02  # the mimic follows its leader
     assert list(hand.opened_apart) == ["left_joint"]
-    assert "at 0 the tips of left_finger and right_finger touch" in hand.opened_apart["left_joint"]
+    assert "at 0 the tips left_finger–right_finger touch" in hand.opened_apart["left_joint"]
     (pinch,) = [a for a in extract(hand).catalog.actions if isinstance(a, PinchTight)]
     assert pinch.open_distance == pytest.approx(0.04, abs=1e-6)
     assert 0.0 <= pinch.targets["left_joint"] < 1e-3
@@ -95,6 +95,34 @@ def test_jaws_that_touch_at_both_limits_are_left_as_described(tmp_path: Path) ->
     always = JAWS_TOUCH_AT_ZERO.replace('box size="0.005 0.01 0.04"', 'box size="0.05 0.01 0.04"')
     hand = HandModel(*handtext.write_hand(tmp_path, always))
     assert hand.joint["left_joint"].open == 0.0 and not hand.opened_apart
+
+
+# Each jaw of the tiny gripper as a linkage whose loop the URDF cut open: a second bar beside the jaw, touching
+# it, driven by the same joint (as the classic Robotiq 2F-85 URDF's outer finger beside its pad).
+BARS = handtext.URDF.replace("</robot>", "".join(f"""
+  <link name="{side}_outer"><collision><origin xyz="0 0.0099 0.02"/>
+    <geometry><box size="0.005 0.01 0.04"/></geometry></collision></link>
+  <joint name="{side}_outer_joint" type="prismatic">
+    <parent link="palm"/><child link="{side}_outer"/><origin xyz="{x} 0 0.005"/><axis xyz="1 0 0"/>
+    <limit lower="{lower}" upper="{upper}" effort="10" velocity="0.05"/>
+    <mimic joint="left_joint" multiplier="{m}" offset="0"/>
+  </joint>""" for side, x, lower, upper, m in (("left", -0.02, 0, 0.02, 1), ("right", 0.02, -0.02, 0, -1)))
+    + "\n</robot>")
+
+
+def test_inferred_fingers_that_are_bars_of_one_linkage_are_one_finger(tmp_path: Path) -> None:
+    (tmp_path / "bars.urdf").write_text(BARS)
+    hand = HandModel(tmp_path / "bars.urdf")
+    assert [f.name for f in hand.fingers] == ["left", "right"]
+    assert dict(hand.choice.dropped) == {
+        "left_outer": "a bar of the linkage ending at 'left' (touching it open and halfway closed)",
+        "right_outer": "a bar of the linkage ending at 'right' (touching it open and halfway closed)",
+    }
+    (pinch,) = [a for a in extract(hand).catalog.actions if isinstance(a, PinchTight)]
+    assert pinch.elements == ["left", "right"]
+    # Jaws that touch at zero only (a Franka hand, inferred) stay two fingers: halfway they are apart.
+    (tmp_path / "jaws.urdf").write_text(JAWS_TOUCH_AT_ZERO)
+    assert [f.name for f in HandModel(tmp_path / "jaws.urdf").fingers] == ["left", "right"]
 
 
 def test_an_srdf_of_macros_that_nothing_calls_is_named_as_such(tmp_path: Path) -> None:

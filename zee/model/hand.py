@@ -15,7 +15,7 @@ import hashlib
 import logging
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import cast
 
@@ -212,10 +212,13 @@ class HandModel:
         self._prepare_coupling()
 
         self.fingers = self._build_fingers(self.choice.fingers, srdf_model)
+        placed = pin.GeometryData(self.geom)
+        if self.choice.palm is not None:  # inferred from the tree
+            self._drop_linkage_bars(placed)
         self.finger = {f.name: f for f in self.fingers}
         self.joint_tips = self._build_joint_tips()
         given = set(srdf_model.group_states.get(open_state, {})) if srdf_model is not None else set()
-        self.opened_apart = self._open_tips_apart(given)
+        self.opened_apart = self._open_tips_apart(given, placed)
         self.collision_pairs = self._collision_pairs(srdf_model)
         if srdf_text is None:
             srdf_text = write_srdf(self)
@@ -438,30 +441,62 @@ class HandModel:
             for a in self.actuated
         }
 
-    def _open_tips_apart(self, given: set[str]) -> dict[str, str]:
-        """Zero clamped is no open pose where two fingertips touch there (a Franka hand's fingers at 0 m, with
-        no SRDF open state): the joints that move them and have no open value in the SRDF open at their other
-        limit instead, kept only if the tips are apart there. Returns why, per joint moved."""
-        moved: dict[str, str] = {}
-        placed = pin.GeometryData(self.geom)
-        for a, b in ((a, b) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]):
-            joints = [n for n in self.tips_of([a.name, b.name]) if n not in given and n not in moved]
-            if not (a.geometries and b.geometries and joints) or self._tip_gap(a, b, placed) > TOUCHING:
-                continue
-            before = {n: self.joint[n].open for n in joints}
-            self._set_open({n: self.joint[n].closed for n in joints})
-            if self._tip_gap(a, b, placed) <= TOUCHING:
-                self._set_open(before)  # apart nowhere: a hand closed by design, left as described
-                continue
-            for n in joints:
-                moved[n] = (f"opens at {self.joint[n].open:g} (its other limit): at {before[n]:g} the tips of "
-                            f"{a.name} and {b.name} touch, and no SRDF open state says otherwise")
-            log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {moved[n]}" for n in joints))
+    def _drop_linkage_bars(self, placed: pin.GeometryData) -> None:
+        """Inferred fingers that are two bars of one linkage, a loop the URDF cut open (the classic Robotiq 2F-85's
+        outer finger and its pad): driven by the same joints and touching at the open pose and halfway to closed
+        (at the closed limit a loop modelled loosely may have come apart by a millimetre or two; two jaws closed at
+        zero are centimetres apart there). The bar with fewer moving joints (on a tie, the later by name) is not a
+        finger."""
+        def drivers(f: Finger) -> set[str]:
+            return {self.tree.driver(j) for j in f.chain}
+
+        halfway = self.open_q.copy()
+        bars: dict[str, str] = {}
+        for k, a in enumerate(self.fingers):
+            for b in self.fingers[k + 1:]:
+                if a.name in bars or b.name in bars or not (a.geometries and b.geometries) or drivers(a) != drivers(b):
+                    continue
+                moved = [self.index(d) for d in drivers(a) if d in self._actuated_index]
+                halfway[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
+                joined = (self._tip_gap(a, b, placed) <= TOUCHING
+                          and self._tip_gap(a, b, placed, halfway) <= TOUCHING)
+                halfway[moved] = self.open_q[moved]
+                if joined:
+                    bar, finger = (a, b) if len(a.chain) < len(b.chain) else (b, a)
+                    bars[bar.name] = (f"a bar of the linkage ending at '{finger.tip_link}' (touching it open and "
+                                      "halfway closed)")
+        if bars:
+            self.fingers = [f for f in self.fingers if f.name not in bars]
+            self.choice = replace(self.choice, fingers=tuple(c for c in self.choice.fingers if c.name not in bars),
+                                  dropped=(*self.choice.dropped, *bars.items()))
+
+    def _open_tips_apart(self, given: set[str], placed: pin.GeometryData) -> dict[str, str]:
+        """Zero clamped is no open pose where fingertips touch there (a Franka hand's fingers at 0 m, with no
+        SRDF open state): the joints that move them and have no open value in the SRDF open at their other limit
+        instead, kept only if no two fingertips touch there. Returns why, per joint moved."""
+        touching = self._touching_tips(placed)
+        joints = sorted({n for pair in touching for n in self.tips_of(pair)} - given, key=self.actuated.index)
+        if not touching or not joints:
+            return {}
+        before = {n: self.joint[n].open for n in joints}
+        self._set_open({n: self.joint[n].closed for n in joints})
+        if self._touching_tips(placed):  # touching either way (a hand closed by design): left as described
+            self._set_open(before)
+            return {}
+        pairs = " and ".join(f"{a}–{b}" for a, b in touching)
+        moved = {n: f"opens at {self.joint[n].open:g} (its other limit): at {before[n]:g} the tips {pairs} touch, "
+                    "and no SRDF open state says otherwise" for n in joints}
+        log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {why}" for n, why in moved.items()))
         return moved
 
-    def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData) -> float:
-        """Distance between the tips of two fingers at the open pose (≤ 0: touching or overlapping)."""
-        q = self.pin_configuration(self.full_positions(self.open_q))
+    def _touching_tips(self, placed: pin.GeometryData) -> list[tuple[str, str]]:
+        """The pairs of fingers whose tips touch at the open pose."""
+        return [(a.name, b.name) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]
+                if a.geometries and b.geometries and self._tip_gap(a, b, placed) <= TOUCHING]
+
+    def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData, q_act: np.ndarray | None = None) -> float:
+        """Distance between the tips of two fingers at `q_act`, else the open pose (≤ 0: touching or overlapping)."""
+        q = self.pin_configuration(self.full_positions(self.open_q if q_act is None else q_act))
         pin.updateGeometryPlacements(self.model, self.data, self.geom, placed, q)
         objects, request = self.geom.geometryObjects, coal.DistanceRequest()
 
