@@ -11,6 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
+import handtext
 import numpy as np
 import pytest
 from conftest import corpus_files, seeded_catalogs, wait_streamed
@@ -22,7 +23,7 @@ from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
 from zee.model.hand import HandModel
-from zee.physics.build import COUPLING_ERROR_BOUND
+from zee.physics.build import COUPLING_ERROR_BOUND, physical
 from zee.physics.scene import SceneError, load_scene, scene_path, shipped_scenes
 from zee.physics.sim import SimHand
 from zee.stack import Stack
@@ -71,6 +72,23 @@ def test_linear_couplings_hold_in_the_simulation() -> None:
     jaws = sim.other_joints()
     assert abs(q[0] - 2.0) < 0.01
     assert abs(jaws["left_jaw_joint"][0] - 0.0125 * q[0]) < 1e-4
+
+
+def test_an_inertia_that_is_not_physical_is_balanced_and_named(tmp_path: Path,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
+    """Exported URDFs often carry inertias no body has (ros-industrial's Robotiq 3F: 0.0008 + 0.001 < 0.01
+    kg·m²); MuJoCo refuses to compile them. They are balanced, as MuJoCo's balanceinertia does, and named."""
+    flat = '<inertial><mass value="0.05"/><inertia ixx="1e-4" iyy="1e-4" izz="1e-2" ixy="0" ixz="0" iyz="0"/>' \
+           "</inertial>"
+    urdf = handtext.URDF.replace('<link name="left">', f'<link name="left">{flat}', 1)
+    hand = HandModel(*handtext.write_hand(tmp_path, urdf))
+    assert not physical(np.asarray(hand.model.inertias[hand.model.getJointId("left_joint")].inertia))
+    with caplog.at_level("WARNING", logger="zee.hal_mujoco"):
+        sim = SimHand(hand, Scene())
+    assert "the inertia below joint left_joint is not physical (principal moments A + B < C): balanced" in caplog.text
+    left = sim.model.body("j_left_joint")
+    assert np.allclose(left.inertia, np.mean(left.inertia))  # its three moments at their mean
+    assert physical(np.diag(sim.model.body("j_right_joint").inertia))
 
 
 def test_shipped_scenes_load() -> None:

@@ -13,7 +13,9 @@ Defaults (where the URDF says nothing; see the README's hal_mujoco section):
   at that speed lags 1 % of the range), 10-100 Hz; armature ``kp / ω²``, ``kv = 2·kp / ω`` (critical damping),
   so that light fingers stay stable at a 1 ms step;
 * URDF ``<dynamics damping friction>`` where given, else ``PASSIVE_DAMPING`` on undriven joints;
-* mass and inertia floors ``MIN_MASS`` / ``MIN_INERTIA`` for links without inertials;
+* mass and inertia floors ``MIN_MASS`` / ``MIN_INERTIA`` for links without inertials; an inertia that is not
+  physical (principal moments breaking A + B >= C, common in exported URDFs) is balanced as MuJoCo's
+  ``balanceinertia`` does (its moments set to their mean), with a warning naming the links;
 * the hand's own weight is compensated (``gravcomp``), as a real hand's drives hold its pose;
 * mimic joints: joint equalities, nearly hard for linear couplings; non-linear ``nlFunPos`` couplings fitted by
   a quartic (MuJoCo's joint equality is a polynomial of degree 4), the fit's largest error over the leader's
@@ -24,6 +26,7 @@ Defaults (where the URDF says nothing; see the README's hal_mujoco section):
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -33,6 +36,8 @@ import numpy as np
 import pinocchio as pin
 
 from zee.model.hand import HandModel
+
+log = logging.getLogger("zee.hal_mujoco")
 
 KP_ERROR = 0.05  # fraction of the joint range at which the actuator gives its full effort
 TRACK_LAG = 0.01  # fraction of the range a joint may lag behind a ramp at its velocity limit
@@ -153,6 +158,12 @@ def _add_geom(spec: mujoco.MjSpec, body: mujoco.MjsBody, shape: object, placemen
         raise ValueError(f"geometry '{name}': unsupported shape {type(shape).__name__}")
 
 
+def physical(inertia: np.ndarray) -> bool:
+    """Whether a rotational inertia (kg·m², 3×3) can be a body's: its principal moments satisfy A + B >= C."""
+    a, b, c = np.linalg.eigvalsh(inertia)
+    return bool(a + b >= c)
+
+
 def build_hand(spec: mujoco.MjSpec, hand: HandModel, base_pos: list[float],
                base_quat: list[float]) -> list[CouplingFit]:
     """Add the hand under a mocap base body named ``base``; returns the coupling fits."""
@@ -172,6 +183,13 @@ def build_hand(spec: mujoco.MjSpec, hand: HandModel, base_pos: list[float],
     weld.name1, weld.name2 = "base", "hand_root"
     weld.solref = list(EQUALITY_SOLREF)
     bodies: dict[int, mujoco.MjsBody] = {0: root}
+    unphysical = [model.names[j] for j in range(1, model.njoints)
+                  if not physical(np.asarray(model.inertias[j].inertia))]
+    if unphysical:
+        spec.compiler.balanceinertia = True
+        log.warning("%s: the inertia below joint%s %s is not physical (principal moments A + B < C): balanced, "
+                    "its moments set to their mean", hand.urdf_path.name, "s" if len(unphysical) > 1 else "",
+                    ", ".join(unphysical))
     for j in range(1, model.njoints):
         parent = bodies[model.parents[j]]
         body = parent.add_body()
