@@ -411,29 +411,29 @@ def test_draining_the_latest_decodes_only_the_newest_sample_of_each_key(
     got: list[tuple[str, int]] = []
     # A second subscriber of the same session gets each sample in the same dispatch as `sub`'s queue: once it
     # has counted a sample, that sample is waiting in `sub`, however slowly a loaded host delivers it.
-    arrived: list[tuple[str, int]] = []
+    arrived: list[tuple[str, int, float]] = []
     decode = bus.msgpack_decoder(HandState).decode
     counter = b.declare_subscriber(
-        "zee/*/state", lambda s: arrived.append(((m := decode(s.payload.to_bytes())).hand, m.seq)))
+        "zee/*/state", lambda s: arrived.append(((m := decode(s.payload.to_bytes())).hand, m.seq, m.position[0])))
     try:
         probes = 0
 
         def probe() -> bool:
             nonlocal probes
-            pubs[0].put(HandState("h0", 0, 1, ["j"], [0.0]), flush=True)
             probes += 1
+            pubs[0].put(HandState("h0", 0, 1, ["j"], [float(probes)]), flush=True)
             return sub.drain(lambda m, _s: None) > 0
 
         assert eventually(probe)
-        # Every probe counted means every probe is in `sub` too: drained here, none is left in flight to be
-        # counted with the states below.
-        assert eventually(lambda: arrived.count(("h0", 0)) >= probes, timeout=20), (probes, arrived)
+        # Probes sent before `a` learnt of the subscription went nowhere; the others arrive in order, so once the
+        # last has been counted (it is in `sub` too) none is left in flight to be counted with the states below.
+        assert eventually(lambda: ("h0", 0, float(probes)) in arrived, timeout=20), (probes, arrived)
         sub.drain(lambda m, _s: None)
         # A loop that fell behind: five states of each hand waiting. Each is sent once the one before has
         # arrived: a DROP publisher whose transmit queue is still full (a loaded host not running Zenoh's
         # thread) drops the sample, and that is not what this test is about.
         def has_arrived(hand: str, seq: int) -> Callable[[], bool]:
-            return lambda: (hand, seq) in arrived
+            return lambda: any(a[:2] == (hand, seq) for a in arrived)
 
         for seq in range(1, 6):
             for k, pub in enumerate(pubs):
