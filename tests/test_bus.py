@@ -124,6 +124,23 @@ def test_embedded_mesh_elects_a_seed_and_heals_when_it_exits(
 
 
 @pytest.mark.process
+def test_joiners_of_one_seed_always_link_to_each_other(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two joiners that gossip introduced both connected at once, and one trio in ten (11 of 100 here) ended with
+    neither link, so the joiners could not hear each other at all. 40 trios: without the one-sided connect rule
+    (zee.bus.session) this fails but for a 1.5 % chance."""
+    for name in ("ZEE_ZENOH_CONFIG", "ZEE_MODE", "ZEE_CONNECT", "ZEE_LISTEN"):
+        monkeypatch.delenv(name, raising=False)
+    stars = []
+    for trio in range(40):
+        port = bus.free_port()
+        with (bus.open_session(embedded_port=port), bus.open_session(embedded_port=port) as b,
+              bus.open_session(embedded_port=port) as c):
+            if not eventually(lambda: len(b.info.peers_zid()) == 2 and len(c.info.peers_zid()) == 2, timeout=10):
+                stars.append(trio)
+    assert not stars, f"trios whose joiners never linked: {stars}"
+
+
+@pytest.mark.process
 def test_an_embedded_joiner_whose_seed_port_speaks_no_zenoh_says_it_is_alone(
     monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture,
 ) -> None:

@@ -72,8 +72,13 @@ def _config(mode: Mode, listen: Sequence[str], connect: Sequence[str], lease_ms:
         "listen": {"endpoints": list(listen)},
         "connect": {"endpoints": list(connect)},
         # Multicast scouting would join unrelated Zenoh systems on the LAN; gossip is what lets a
-        # star of peers (everyone connects to one seed) turn into a full mesh.
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+        # star of peers (everyone connects to one seed) turn into a full mesh. Of two peers gossip introduces,
+        # only the one with the greater id connects: when both did at once, both links could be dropped as
+        # duplicates, and one trio in ten stayed a star whose joiners never heard each other (a seed peer does
+        # not route between them).
+        "scouting": {"multicast": {"enabled": False},
+                     "gossip": {"enabled": True,
+                                "autoconnect_strategy": {"peer": {"to_peer": "greater-zid", "to_router": "always"}}}},
         # Needed by AdvancedPublisher (latched catalogs/results) and gives samples a timestamp.
         "timestamping": {"enabled": True},
         # keep_alive messages per lease: the default ratio, stated so the pair reads together.
