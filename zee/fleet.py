@@ -278,8 +278,8 @@ def _joined(command: Callable[[argparse.Namespace], int]) -> Callable[[argparse.
 def cmd_ls(args: argparse.Namespace) -> int:
     with open_session_from_args(args) as session:
         rows = list_hands(session, window_s=args.window, timeout=args.timeout)
-        linked = bool(session.info.peers_zid() or session.info.routers_zid())
-    if not rows and not linked:  # an empty table alone would not say whether anything was there to ask
+        alone = not bus.linked(session)
+    if not rows and alone:  # an empty table alone would not say whether anything was there to ask
         print(f"zee ls: no other zee process linked at {endpoint_text(args)}: is `zee up` running?", file=sys.stderr)
     if args.json:
         sys.stdout.buffer.write(msgspec.json.encode(rows) + b"\n")

@@ -232,23 +232,26 @@ def _open(config: Mapping[str, Any] | zenoh.Config | None, embedded_port: int) -
     return session
 
 
-def _warn_if_alone(session: zenoh.Session, seed: str, wait_s: float = JOIN_WAIT_S) -> None:
+def linked(session: zenoh.Session) -> bool:
+    """Whether the session has a link to any other Zenoh peer or router."""
+    return bool(session.info.peers_zid() or session.info.routers_zid())
+
+
+def _warn_if_alone(session: zenoh.Session, seed: str) -> None:
     """Say so if the seed's port took this joiner nowhere: held by a program that speaks no Zenoh, or by a
     mesh that refuses this installation's credentials. The session would otherwise wait alone in silence."""
 
     def check() -> None:
-        end = time.monotonic() + wait_s
-        while time.monotonic() < end:
-            if session.is_closed():  # a short command that is done (a closed session lists no peers)
+        end = time.monotonic() + JOIN_WAIT_S
+        while not session.is_closed():  # a closed session (a short command that is done) lists no peers
+            if linked(session):
                 return
-            if session.info.peers_zid() or session.info.routers_zid():
+            if time.monotonic() >= end:
+                log.warning("embedded mesh: nothing on %s answered as a zee seed within %g s (a program that is not "
+                            "zee holds the port, or a mesh with other credentials): this process is alone; choose "
+                            "another port with --port N", seed, JOIN_WAIT_S)
                 return
             time.sleep(0.1)
-        if session.is_closed():
-            return
-        log.warning("embedded mesh: nothing on %s answered as a zee seed within %g s (a program that is not "
-                    "zee holds the port, or a mesh with other credentials): this process is alone; choose "
-                    "another port with --port N", seed, wait_s)
 
     threading.Thread(target=check, name="zee-join-check", daemon=True).start()
 

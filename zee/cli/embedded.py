@@ -109,7 +109,7 @@ def _busy(args: argparse.Namespace, exc: bus.PortInUse) -> ZeeError:
         with bus.open_session(probe) as session:
             settle(session, timeout=1.0)
             alive = [s for s in ("extractor", "commander", "hal")
-                     if (session.info.peers_zid() or session.info.routers_zid())  # zee up's seed is a router
+                     if bus.linked(session)  # a peer, or zee up's seed, a router
                      and wait_alive(session, keys.alive(s), 0.3)]
     except zenoh.ZError:
         return exc
