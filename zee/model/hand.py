@@ -450,21 +450,19 @@ class HandModel:
         def drivers(f: Finger) -> set[str]:
             return {self.tree.driver(j) for j in f.chain}
 
-        halfway = self.open_q.copy()
+        candidates = [(a, b) for a, b in self._touching_tips(placed) if drivers(a) == drivers(b)]
         bars: dict[str, str] = {}
-        for k, a in enumerate(self.fingers):
-            for b in self.fingers[k + 1:]:
-                if a.name in bars or b.name in bars or not (a.geometries and b.geometries) or drivers(a) != drivers(b):
-                    continue
-                moved = [self.index(d) for d in drivers(a) if d in self._actuated_index]
-                halfway[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
-                joined = (self._tip_gap(a, b, placed) <= TOUCHING
-                          and self._tip_gap(a, b, placed, halfway) <= TOUCHING)
-                halfway[moved] = self.open_q[moved]
-                if joined:
-                    bar, finger = (a, b) if len(a.chain) < len(b.chain) else (b, a)
-                    bars[bar.name] = (f"a bar of the linkage ending at '{finger.tip_link}' (touching it open and "
-                                      "halfway closed)")
+        for a, b in candidates:
+            if a.name in bars or b.name in bars:
+                continue
+            moved = [self.index(d) for d in drivers(a) if d in self._actuated_index]
+            halfway = self.open_q.copy()
+            halfway[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
+            self._place(placed, halfway)
+            if self._tip_gap(a, b, placed) <= TOUCHING:
+                bar, finger = (a, b) if len(a.chain) < len(b.chain) else (b, a)
+                bars[bar.name] = (f"a bar of the linkage ending at '{finger.tip_link}' (touching it open and "
+                                  "halfway closed)")
         if bars:
             self.fingers = [f for f in self.fingers if f.name not in bars]
             self.choice = replace(self.choice, fingers=tuple(c for c in self.choice.fingers if c.name not in bars),
@@ -475,7 +473,8 @@ class HandModel:
         SRDF open state): the joints that move them and have no open value in the SRDF open at their other limit
         instead, kept only if no two fingertips touch there. Returns why, per joint moved."""
         touching = self._touching_tips(placed)
-        joints = sorted({n for pair in touching for n in self.tips_of(pair)} - given, key=self.actuated.index)
+        joints = sorted({n for a, b in touching for n in self.tips_of([a.name, b.name])} - given,
+                        key=self.actuated.index)
         if not touching or not joints:
             return {}
         before = {n: self.joint[n].open for n in joints}
@@ -483,21 +482,25 @@ class HandModel:
         if self._touching_tips(placed):  # touching either way (a hand closed by design): left as described
             self._set_open(before)
             return {}
-        pairs = " and ".join(f"{a}–{b}" for a, b in touching)
+        pairs = " and ".join(f"{a.name}–{b.name}" for a, b in touching)
         moved = {n: f"opens at {self.joint[n].open:g} (its other limit): at {before[n]:g} the tips {pairs} touch, "
                     "and no SRDF open state says otherwise" for n in joints}
         log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {why}" for n, why in moved.items()))
         return moved
 
-    def _touching_tips(self, placed: pin.GeometryData) -> list[tuple[str, str]]:
-        """The pairs of fingers whose tips touch at the open pose."""
-        return [(a.name, b.name) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]
+    def _touching_tips(self, placed: pin.GeometryData) -> list[tuple[Finger, Finger]]:
+        """The pairs of fingers whose tips touch at the open pose (`placed` is left there)."""
+        self._place(placed, self.open_q)
+        return [(a, b) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]
                 if a.geometries and b.geometries and self._tip_gap(a, b, placed) <= TOUCHING]
 
-    def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData, q_act: np.ndarray | None = None) -> float:
-        """Distance between the tips of two fingers at `q_act`, else the open pose (≤ 0: touching or overlapping)."""
-        q = self.pin_configuration(self.full_positions(self.open_q if q_act is None else q_act))
-        pin.updateGeometryPlacements(self.model, self.data, self.geom, placed, q)
+    def _place(self, placed: pin.GeometryData, q_act: np.ndarray) -> None:
+        """Pose every geometry in `placed` at actuated positions `q_act`."""
+        pin.updateGeometryPlacements(self.model, self.data, self.geom, placed,
+                                     self.pin_configuration(self.full_positions(q_act)))
+
+    def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData) -> float:
+        """Distance between the tips of two fingers as `placed` poses them (≤ 0: touching or overlapping)."""
         objects, request = self.geom.geometryObjects, coal.DistanceRequest()
 
         def gap(i: int, j: int) -> float:
