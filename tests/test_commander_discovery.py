@@ -1,24 +1,38 @@
-"""The commander takes a hand up even when its extractor's latched model and catalog never reach it.
+"""The commander takes a hand up, and lets its goals in, even when news of the hand comes late or not at all.
 
 A latched sample is put once; put while the route from the extractor to the commander's session is still
 being built (clients of a router at load 20: about one stack start in six), it never arrives and the hand was
-never ready. The commander then asks the extractor's `model` and `catalog` queryables."""
+never ready. The commander then asks the extractor's `model` and `catalog` queryables. Likewise a HAL's
+states let its goals in before its liveliness token reaches the commander."""
 
 from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from types import SimpleNamespace
 
 import pytest
 import zenoh
 from conftest import eventually, extraction, load_hand
 
+from schemas.messages import GoalStatus, GraspGoal
 from services.commander.service import CommanderService, HandSlot, group_by_link
+from services.hal_dummy.service import DummyHal
 from zee import bus
+from zee.client import HandClient
+from zee.errors import ErrorCode
+from zee.hal import HalRunner
 
 pytestmark = pytest.mark.process
 
 HAND = "five_finger"
 
 
-def test_a_description_whose_latched_samples_never_came_is_asked_from_the_extractor() -> None:
+@contextmanager
+def description_served(port: int) -> Iterator[zenoh.Session]:
+    """A stand-in extractor of HAND on the mesh at ``port``: its latched model and catalog publishers,
+    announced but never put to, and the ``model`` and ``catalog`` queryables that answer."""
     info = load_hand(f"bundled:{HAND}").info(HAND)
     catalog = extraction(f"bundled:{HAND}").catalog
     keys = bus.KeySpace().hand(HAND)
@@ -28,23 +42,63 @@ def test_a_description_whose_latched_samples_never_came_is_asked_from_the_extrac
         payload, encoding = payloads[str(query.key_expr)]
         query.reply(query.key_expr, payload, encoding=encoding)
 
-    port = bus.free_port()
-    with (bus.open_session(bus.peer_config([bus.loopback(port)])) as session,
-          bus.open_session(bus.peer_config(connect=[bus.loopback(port)])) as extractor):
-        # The extractor's side minus its puts: the publishers announce themselves, nothing is ever sent.
+    with bus.open_session(bus.peer_config(connect=[bus.loopback(port)])) as extractor:
         declared = [bus.declare_latched_publisher(extractor, key) for key in payloads]
         declared += [extractor.declare_queryable(key, serve, complete=True) for key in payloads]
+        try:
+            yield extractor
+        finally:
+            for item in declared:
+                item.undeclare()
+
+
+def test_a_description_whose_latched_samples_never_came_is_asked_from_the_extractor() -> None:
+    port = bus.free_port()
+    with (bus.open_session(bus.peer_config([bus.loopback(port)])) as session,
+          description_served(port) as extractor):
         commander = CommanderService(session, bus.KeySpace())
         try:
             assert eventually(lambda: (s := commander.slots.get(HAND)) is not None and s.controller is not None,
                               timeout=20)
             slot = commander.slots[HAND]
-            assert (slot.info, slot.catalog) == (info, catalog)
+            assert (slot.info, slot.catalog) == (load_hand(f"bundled:{HAND}").info(HAND),
+                                                 extraction(f"bundled:{HAND}").catalog)
             assert slot.extractor == str(extractor.info.zid())  # bound to the session that answered
         finally:
             commander.close()
-            for item in declared:
-                item.undeclare()
+
+
+def test_a_goal_sent_before_the_commander_has_news_of_the_hal_waits_for_its_states(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A client may hear of a (re)started HAL before the commander does. CI once saw a goal sent on the HAL's
+    token refused with no_hal, the commander's news of that token a few milliseconds behind the client's.
+    Here the HAL's token never comes at all: its states alone must let the goal in."""
+    declare_alive = bus.declare_alive
+
+    def hal_token_lost_on_its_way(session: zenoh.Session, key: str) -> object:
+        return SimpleNamespace(undeclare=lambda: None) if key.endswith("/alive/hal") else declare_alive(session, key)
+
+    monkeypatch.setattr(bus, "declare_alive", hal_token_lost_on_its_way)
+    port = bus.free_port()
+    with (bus.open_session(bus.peer_config([bus.loopback(port)])) as session, description_served(port)):
+        commander = CommanderService(session, bus.KeySpace())
+        try:
+            assert eventually(lambda: (s := commander.slots.get(HAND)) is not None and s.controller is not None,
+                              timeout=20)
+            client = HandClient(session, HAND)
+            hal = HalRunner(DummyHal(HAND, load_hand(f"bundled:{HAND}")),
+                            config=bus.peer_config(connect=[bus.loopback(port)]))
+            with hal:
+                result = client.grasp(GraspGoal("trig", ["index"], closure=30.0), timeout=20)
+                assert result is not None and result.status == GoalStatus.SUCCEEDED
+            slot = commander.slots[HAND]
+            assert eventually(lambda: slot.stale(time.monotonic()), timeout=5)
+            with pytest.raises(bus.RpcError) as refused:  # its states stopped too: refused
+                client.send(GraspGoal("trig", ["index"], closure=0.0))
+            assert refused.value.code == ErrorCode.NO_HAL
+            client.close()
+        finally:
+            commander.close()
 
 
 class LearntWhileRead(HandSlot):

@@ -58,7 +58,7 @@ log = logging.getLogger("zee.commander")
 RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch, per hand
 STALE_S = 0.1  # no state for this long (and 5 periods at least): stop streaming to that hand
 STALE_PERIODS = 5
-FIRST_STATE_WAIT_S = 0.5  # a grasp for a live HAL not heard from yet waits this long for its first state
+FIRST_STATE_WAIT_S = 0.5  # a grasp for a hand not heard from yet, or silent, waits this long for a fresh state
 HAL_STALE_S = 2.0  # a goal whose HAL sends no state for this long (its token alive or not) is aborted
 SELF_STALL_S = 0.5  # the control loop did not run for this long: this commander was stalled, not its HALs
 RECOVERY_S = 2.0  # ... and a HAL token lost then counts as lost only if the HAL stays silent this long
@@ -563,7 +563,7 @@ class CommanderService:
         fmt = bus.wire_format(query.encoding, b"" if query.payload is None else query.payload.to_bytes())
         slot = self._hand_of(query)
         assert slot.controller is not None
-        self._await_first_state(slot)
+        self._await_fresh_state(slot)
         # A HAL whose states flow is alive, even if news of its liveliness token is still on its way.
         if not self.presence.is_alive(slot.hand) and slot.stale(time.monotonic()):
             raise bus.RpcError(ErrorCode.NO_HAL, f"no HAL is alive for hand {slot.hand}")
@@ -580,20 +580,24 @@ class CommanderService:
         self._publish_record(self.space.hand(slot.hand).goal_request(accepted.goal_id), goal, fmt)
         return GoalAccepted(accepted.goal_id)
 
-    def _await_first_state(self, slot: HandSlot) -> None:
-        """If no state came yet from the hand's HAL: read them now, and wait a little for one if it is alive.
+    def _await_fresh_state(self, slot: HandSlot) -> None:
+        """If no state came yet from the hand's HAL, or its states stopped: read them now, and wait a little
+        for a fresh one (FIRST_STATE_WAIT_S; longer while a live HAL's session is still being learnt).
 
-        Just after this commander or the HAL (re)started, the HAL may still be learning of the state
-        subscription: a goal sent then would otherwise be refused with no_hal.
+        Just after this commander or the HAL (re)started, the client may have news of the HAL before this
+        commander: its token and its first states may still be on their way here, or the HAL may still be
+        learning of the state subscription. A goal sent then would otherwise be refused with no_hal.
         """
         assert slot.controller is not None
-        # Its states are taken once hal/info has named the HAL's session: that query may still be on its way.
-        deadline = time.monotonic() + FIRST_STATE_WAIT_S + (1.5 if slot.hal_session is None else 0.0)
-        while slot.controller.measured is None:
+        start = time.monotonic()
+        while True:
             self.states.drain_latest(self._observe)
-            if slot.controller.measured is not None or not self.presence.is_alive(slot.hand):
+            now = time.monotonic()
+            if slot.controller.measured is not None and not slot.stale(now):
                 return
-            if time.monotonic() >= deadline:
+            # Its states are taken once hal/info has named the HAL's session: that query may still be on its way.
+            learning = self.presence.is_alive(slot.hand) and slot.hal_session is None
+            if now - start >= FIRST_STATE_WAIT_S + (1.5 if learning else 0.0):
                 return
             time.sleep(0.005)
 
