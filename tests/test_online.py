@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.process, pytest.mark.timeout(300)]
 
 HAND = "ff"  # five_finger under another id: hand ids are the commander's, not the URDF's
 GRIPPER = "grip"  # parallel_gripper with a virtual sphere between the jaws, its HAL at GRIPPER_HZ
-GRIPPER_HZ = 250.0
+GRIPPER_HZ = 125.0
 NO_HAL = "lonely"  # served by the extractor, no HAL
 # More five_finger hands, with HALs only while a test runs goals on several hands at once (each its own goals).
 SPARE = ("ff2", "ff3")
@@ -177,13 +177,15 @@ def test_deadline(stack: Stack, client: HandClient) -> None:
 
 
 def test_setpoints_stream_at_each_hals_own_rate(stack: Stack) -> None:
-    """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 250 Hz here).
+    """The commander ticks every hand at the rate its HAL tells in hal/info (500 Hz and 125 Hz here).
 
-    Never faster than a HAL's rate, and for the 500 Hz hand faster than the other hand's 250 Hz could give:
+    Never faster than a HAL's rate, and for the 500 Hz hand faster than the other hand's 125 Hz could give:
     ticked at the other hand's rate, one of the two would fail. What a loaded machine lets such a loop reach is
     measured in the same window, the HAL's own state stream (a loop of the same kind in another process): the
     commander keeps pace with it within a margin that holds under CPU hogs (three hogs: the commander's loop, a
-    process with more work per tick, reached 293 Hz while the HAL's reached 437)."""
+    process with more work per tick, reached 293 Hz while the HAL's reached 437). The two rates are far apart
+    so that the last check holds on such a host too: with two hogs the 500 Hz hand got 254 set-points a second,
+    which told nothing against a 250 Hz one."""
     assert stack.session is not None
     keys = {h: bus.KeySpace().hand(h) for h in (HAND, GRIPPER)}
     times: dict[tuple[str, str], list[int]] = {(h, k): [] for h in keys for k in ("setpoint", "state")}
