@@ -43,12 +43,12 @@ def description_served(port: int) -> Iterator[zenoh.Session]:
         query.reply(query.key_expr, payload, encoding=encoding)
 
     with bus.open_session(bus.peer_config(connect=[bus.loopback(port)])) as extractor:
-        declared = [bus.declare_latched_publisher(extractor, key) for key in payloads]
-        declared += [extractor.declare_queryable(key, serve, complete=True) for key in payloads]
+        publishers = [bus.declare_latched_publisher(extractor, key) for key in payloads]
+        queryables = [extractor.declare_queryable(key, serve, complete=True) for key in payloads]
         try:
             yield extractor
         finally:
-            for item in declared:
+            for item in (*publishers, *queryables):
                 item.undeclare()
 
 
