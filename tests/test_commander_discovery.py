@@ -48,8 +48,10 @@ def description_served(port: int) -> Iterator[zenoh.Session]:
         try:
             yield extractor
         finally:
-            for item in (*publishers, *queryables):
-                item.undeclare()
+            for publisher in publishers:
+                publisher.undeclare()
+            for queryable in queryables:
+                queryable.undeclare()
 
 
 def test_a_description_whose_latched_samples_never_came_is_asked_from_the_extractor() -> None:
