@@ -8,13 +8,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from itertools import combinations
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 import pytest
 from conftest import ALL_HANDS, extraction, hand_files, load_hand, tiered
+from handtext import URDF, write_hand
 
 from schemas import MultiPinchTight, PinchLoose, PinchTight
+from zee.extraction.extract import extract
+from zee.model.hand import HandModel
 
 
 def tip_distance_fn(name: str) -> Callable[[dict[str, float], str, str], float]:
@@ -89,3 +93,20 @@ def test_pinch_kinds_are_exclusive(name: str) -> None:
     tight = {tuple(a.elements) for a in actions if isinstance(a, PinchTight)}
     loose = {tuple(a.elements) for a in actions if isinstance(a, PinchLoose)}
     assert not tight & loose, name
+
+
+def test_jaws_that_stop_just_short_of_each_other_are_a_loose_pinch(tmp_path: Path) -> None:
+    """Two prismatic jaws of their own (no mimic) whose limits leave the pads 2 mm apart, as Unitree's Dex1-1
+    gripper leaves them 1.1 mm: with their travel lifted they would touch, so closing both is a loose pinch, at
+    both limits. The reference framework lifts revolute limits only: under its rules there is no pinch."""
+    urdf = URDF.replace('<limit lower="0" upper="0.02"', '<limit lower="0" upper="0.0165"')
+    urdf = urdf.replace('<limit lower="-0.02" upper="0"', '<limit lower="-0.0165" upper="0"')
+    urdf = urdf.replace('<mimic joint="left_joint" multiplier="-1" offset="0"/>', "")
+    hand = HandModel(*write_hand(tmp_path, urdf))
+    loose = [a for a in extract(hand).catalog.actions if isinstance(a, PinchLoose)]
+    assert [(a.elements, a.targets) for a in loose] == [(["left_finger", "right_finger"], {"left_joint": 0.0165,
+                                                                             "right_joint": -0.0165})]
+    assert loose[0].closest.distance == pytest.approx(0.002, abs=1e-6)
+    reference = extract(hand, reference_rules=True)
+    assert not [a for a in reference.catalog.actions if isinstance(a, PinchLoose | PinchTight)]
+    assert any(r.kind == "pinch_loose" and "lifted" in r.reason for r in reference.catalog.rejected)

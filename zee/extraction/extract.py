@@ -75,7 +75,7 @@ def extract(
     actions: list[AnyAction] = []
     rejected: list[Rejection] = []
     notes: list[Note] = []
-    search = PinchSearch(hand, tolerance, self_collision=not reference_rules)
+    search = PinchSearch(hand, tolerance, self_collision=not reference_rules, lift_prismatic=not reference_rules)
     roles = {} if reference_rules else joint_roles(hand)
     notes += [Note("joint_role", [j], f"{r.finger}: {r.describe()}") for j, r in roles.items()]
     if search.collision is not None:

@@ -77,12 +77,14 @@ class PinchFound:
 
 class PinchSearch:
     def __init__(self, hand: HandModel, tolerance: float = DEFAULT_CONTACT_TOLERANCE,
-                 self_collision: bool = True, resolution: float = CONTACT_RESOLUTION) -> None:
+                 self_collision: bool = True, resolution: float = CONTACT_RESOLUTION,
+                 lift_prismatic: bool = True) -> None:
         if not resolution > 0:
             raise ValueError(f"contact resolution {resolution} m is not positive")
         self.hand = hand
         self.tolerance = tolerance
         self.resolution = resolution
+        self.lift_prismatic = lift_prismatic
         self.hull = TipGeometry(hand, exact=False, tolerance=tolerance)
         self.exact = TipGeometry(hand, exact=True, tolerance=tolerance, placements=self.hull.placements)
         self.collision = SelfCollision(self.hull) if self_collision else None
@@ -99,10 +101,14 @@ class PinchSearch:
     def box(self, fingers: tuple[str, ...], lifted: bool = False) -> Box:
         joints = [self.hand.index(n) for n in self.hand.tips_of(fingers)]
         lower, upper = self.hand.lower[joints].copy(), self.hand.upper[joints].copy()
-        if lifted:  # revolute joints over a full turn
+        if lifted:
             for k, i in enumerate(joints):
                 if self.hand.joint[self.hand.actuated[i]].type != "prismatic":
-                    lower[k], upper[k] = -math.pi, math.pi
+                    lower[k], upper[k] = -math.pi, math.pi  # over a full turn
+                elif self.lift_prismatic:
+                    # Their travel again on each side: jaws that stop just short of each other would touch.
+                    span = upper[k] - lower[k]
+                    lower[k], upper[k] = lower[k] - span, upper[k] + span
         return Box(joints, lower, upper)
 
     def full(self, box: Box, x: np.ndarray) -> np.ndarray:
