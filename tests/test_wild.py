@@ -12,8 +12,10 @@ from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
 from schemas import PinchTight, SingleJointMultipleTips, Trig
 from zee import cli
+from zee.errors import HandDescriptionError
 from zee.extraction.extract import extract
 from zee.model.hand import HandModel
+from zee.model.kintree import SeveralHands
 from zee.model.srdf import UnknownEndEffector
 
 PANDA_ARM = [f"panda_joint{i}" for i in range(1, 8)]
@@ -123,6 +125,75 @@ def test_inferred_fingers_that_are_bars_of_one_linkage_are_one_finger(tmp_path: 
     # Jaws that touch at zero only (a Franka hand, inferred) stay two fingers: halfway they are apart.
     (tmp_path / "jaws.urdf").write_text(JAWS_TOUCH_AT_ZERO)
     assert [f.name for f in HandModel(tmp_path / "jaws.urdf").fingers] == ["left", "right"]
+
+
+def robot(arms: tuple[str, ...], legs: int = 0) -> str:
+    """A body with `legs` two-joint legs and a two-joint arm per prefix of `arms`, each arm carrying the tiny
+    gripper (its links and joints prefixed): a humanoid, or a quadruped with one arm, in miniature."""
+    parts = ['<robot name="body">', '<link name="body"><collision><geometry><box size="0.2 0.1 0.1"/></geometry>'
+             '</collision></link>']
+    segment = '<collision><geometry><box size="0.02 0.02 0.1"/></geometry></collision>'
+    revolute = '<axis xyz="0 1 0"/><limit lower="-1" upper="1" effort="10" velocity="1"/>'
+    limbs = [(f"{p}arm", f"{p}palm") for p in arms] + [(f"leg{k}", None) for k in range(legs)]
+    for n, (limb, end) in enumerate(limbs):
+        parts += [f'<link name="{limb}1">{segment}</link>', f'<link name="{limb}2">{segment}</link>',
+                  f'<joint name="{limb}_joint1" type="revolute"><parent link="body"/><child link="{limb}1"/>'
+                  f'<origin xyz="{0.1 * n} 0 0"/>{revolute}</joint>',
+                  f'<joint name="{limb}_joint2" type="revolute"><parent link="{limb}1"/><child link="{limb}2"/>'
+                  f'<origin xyz="0 0 0.1"/>{revolute}</joint>']
+        if end is not None:
+            prefix = end[:-len("palm")]
+            gripper = handtext.URDF.split("\n", 2)[2].rsplit("</robot>", 1)[0]
+            for name in ("palm", "left_joint", "right_joint", '"left"', '"right"'):
+                bare = name.strip('"')
+                gripper = gripper.replace(f'"{bare}"', f'"{prefix}{bare}"')
+            parts += [gripper, f'<joint name="{prefix}wrist" type="fixed"><parent link="{limb}2"/>'
+                               f'<child link="{end}"/><origin xyz="0 0 0.1"/></joint>']
+    return "\n".join([*parts, "</robot>"])
+
+
+def test_a_urdf_of_two_hands_on_arms_asks_which_one(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A humanoid (Unitree's G1 with two BrainCo hands, no SRDF): its pelvis, where legs and torso branch, is
+    no palm; the hands hang below on arms, and which one is meant is for the user to say (--palm)."""
+    urdf = tmp_path / "humanoid.urdf"
+    urdf.write_text(robot(("l_", "r_"), legs=2))
+    with pytest.raises(SeveralHands) as several:
+        HandModel(urdf)
+    assert str(several.value.problem) == ("several hands below 'body', on arms: palms 'l_palm', 'r_palm'; "
+                                         "choose one with --palm LINK")
+    hand = HandModel(urdf, palm="r_palm")
+    assert (hand.palm, [f.name for f in hand.fingers]) == ("r_palm", ["r_left", "r_right"])
+    assert {"r_arm_joint1", "r_arm_joint2", "l_left_joint", "leg0_joint1"} <= set(hand.outside)
+    assert cli.main(["extract", str(urdf), "-q"]) == 2
+    assert "choose one with --palm LINK" in capsys.readouterr().err
+    assert cli.main(["extract", str(urdf), "-q", "--json", "--palm", "l_palm"]) == 0
+    catalog = msgspec.json.decode(capsys.readouterr().out)
+    assert {tuple(a["elements"]) for a in catalog["actions"] if a["kind"] == "pinch_tight"} == {("l_left", "l_right")}
+
+
+def test_one_hand_on_an_arm_beside_legs_is_the_hand(tmp_path: Path) -> None:
+    """A quadruped with an arm and a gripper: the trunk, where the legs and the arm branch, is no palm either."""
+    urdf = tmp_path / "quadruped.urdf"
+    urdf.write_text(robot(("g_",), legs=4))
+    hand = HandModel(urdf)
+    assert (hand.palm, [f.name for f in hand.fingers]) == ("g_palm", ["g_left", "g_right"])
+
+
+def test_a_joint_named_as_its_link_is_no_ambiguity(tmp_path: Path) -> None:
+    """Unitree's G1 with BrainCo hands names a joint and a link `right_thumb_tip`: Pinocchio's frame lookup by
+    name alone raised "Several frames match the filter" out of `zee extract`, a traceback."""
+    urdf, _ = handtext.write_hand(tmp_path, handtext.URDF.replace('"right_joint"', '"right"'))
+    hand = HandModel(urdf)
+    assert [f.fingertip for f in hand.fingers] == ["left", "right"]
+    assert {n: hand.joint_tips[n] for n in hand.actuated} == {"left_joint": ("left", "right")}
+
+
+def test_palm_is_refused_where_it_cannot_apply(tmp_path: Path) -> None:
+    urdf, srdf = handtext.write_hand(tmp_path)
+    with pytest.raises(HandDescriptionError, match="no such link"):
+        HandModel(urdf, palm="wrist")
+    with pytest.raises(HandDescriptionError, match="the SRDF names the hand"):
+        HandModel(urdf, srdf, palm="palm")
 
 
 def test_an_srdf_of_macros_that_nothing_calls_is_named_as_such(tmp_path: Path) -> None:

@@ -346,7 +346,7 @@ class HandPoser:
                                                                               strict=True)
                                if m is None and link in hand.hand_links})
         # The palm's own geometry: what moves with the palm link (a wrist or arm above it may move it).
-        palm_joint = hand.model.frames[hand.model.getFrameId(hand.palm)].parentJoint
+        palm_joint = hand.link_frame(hand.palm).parentJoint
         self.palm_geometries = [i for i, (g, m) in enumerate(zip(objects, self.meshes, strict=True))
                                 if m is not None and g.parentJoint == palm_joint]
 

@@ -148,7 +148,7 @@ class HandModel:
     def __init__(
         self, urdf: str | Path, srdf: str | Path | None = None, open_state: str = "open", *,
         packages: PackageIndex | None = None, xacro_args: dict[str, str] | None = None,
-        end_effector: str | None = None,
+        end_effector: str | None = None, palm: str | None = None,
     ) -> None:
         self.urdf_path = Path(urdf)
         self.srdf_path = Path(srdf) if srdf is not None else None
@@ -171,6 +171,11 @@ class HandModel:
         elif end_effector is not None:
             raise HandDescriptionError(f"--end-effector {end_effector}: there is no SRDF to choose from",
                                        self.urdf_path)
+        if palm is not None and srdf_model is not None:
+            raise HandDescriptionError(f"--palm {palm}: the SRDF names the hand (choose among its end effectors "
+                                       "with --end-effector)", self.srdf_path)
+        if palm is not None and palm not in self.links:
+            raise HandDescriptionError(f"--palm {palm}: no such link in the URDF", self.urdf_path)
 
         xml = ET.tostring(udoc.root, encoding="unicode")
         self.urdf_xml = xml  # expanded, meshes resolved: what Pinocchio loaded (an independent check reloads it)
@@ -190,9 +195,11 @@ class HandModel:
         if srdf_model is not None:
             self.choice = srdf_model.choose(self.tree, end_effector)
         else:
-            inference = self.tree.infer()
+            inference = self.tree.infer(palm)
+            how = f"chosen with --palm {palm}: " if palm is not None else ""
             self.choice = HandChoice(inference.fingers, None, None, inference.palm,
-                                     f"no SRDF: palm '{inference.palm}' inferred from the URDF tree", inference.dropped)
+                                     f"no SRDF: {how}palm '{inference.palm}' inferred from the URDF tree",
+                                     inference.dropped)
         self.palm = self.choice.palm or self.tree.common_ancestor([f.base for f in self.choice.fingers])
         self.outside = self._outside_joints()
         self.hand_links = set(self.tree.subtree(self.palm))
@@ -419,6 +426,11 @@ class HandModel:
             i for i, g in enumerate(self.geom.geometryObjects) if self.model.frames[g.parentFrame].name == link
         )
 
+    def link_frame(self, link: str) -> pin.Frame:
+        """The Pinocchio frame of a link. By type: a URDF may give a joint the name of a link (Unitree's G1 with
+        BrainCo hands names both `right_thumb_tip`), and a frame asked by name alone is then ambiguous."""
+        return self.model.frames[self.model.getFrameId(link, pin.FrameType.BODY)]
+
     def _pin_ancestors(self, joint_id: int) -> list[int]:
         chain = []
         while joint_id > 0:
@@ -434,7 +446,7 @@ class HandModel:
                 movers[j.coupling.leader].add(j.name)
         self._tip_ancestors: dict[str, list[str]] = {}
         for f in self.fingers:
-            frame = self.model.frames[self.model.getFrameId(f.fingertip)]
+            frame = self.link_frame(f.fingertip)
             self._tip_ancestors[f.name] = [self.model.names[i] for i in self._pin_ancestors(frame.parentJoint)]
         return {
             a: tuple(f.name for f in self.fingers if movers[a] & set(self._tip_ancestors[f.name]))

@@ -1,7 +1,8 @@
 """The hand-input options every command and service that loads a hand takes, in one place.
 
-`--package-path DIR` (repeatable), `--xacro-arg NAME:=VALUE` (repeatable) and `--end-effector NAME`. `zee demo`
-and `zee up` pass them on to the services they start, so every process loads the same hand.
+`--package-path DIR` (repeatable), `--xacro-arg NAME:=VALUE` (repeatable), `--end-effector NAME` and
+`--palm LINK`. `zee demo` and `zee up` pass them on to the services they start, so every process loads the same
+hand.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ class HandOptions:
     package_paths: tuple[str, ...] = ()
     xacro_args: tuple[str, ...] = ()
     end_effector: str | None = None
+    palm: str | None = None
 
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,10 +35,13 @@ class HandOptions:
                            help="an argument for the .xacro files (repeatable); others take the files' defaults")
         group.add_argument("--end-effector", metavar="NAME",
                            help="the SRDF end effector to use (default: the one with the most fingers)")
+        group.add_argument("--palm", metavar="LINK",
+                           help="without an SRDF: the hand's palm link, where its fingers are inferred (for a URDF "
+                           "of several hands: a humanoid, a robot with two arms)")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> HandOptions:
-        options = cls(tuple(args.package_path), tuple(args.xacro_arg), args.end_effector)
+        options = cls(tuple(args.package_path), tuple(args.xacro_arg), args.end_effector, args.palm)
         parse_xacro_args(options.xacro_args)  # a malformed one is an error before anything starts
         return options
 
@@ -44,7 +49,8 @@ class HandOptions:
         """The same options as command-line arguments, for a service this process starts."""
         out = [f"--package-path={p}" for p in self.package_paths]
         out += [f"--xacro-arg={a}" for a in self.xacro_args]
-        return out + ([f"--end-effector={self.end_effector}"] if self.end_effector else [])
+        out += [f"--end-effector={self.end_effector}"] if self.end_effector else []
+        return out + ([f"--palm={self.palm}"] if self.palm else [])
 
     def load(self, urdf: str | Path, srdf: str | Path | None, open_state: str = "open") -> HandModel:
         from zee.model.hand import HandModel  # Pinocchio is imported only when a hand is loaded
@@ -52,5 +58,5 @@ class HandOptions:
 
         return HandModel(
             urdf, srdf, open_state, packages=PackageIndex.from_env(self.package_paths),
-            xacro_args=parse_xacro_args(self.xacro_args), end_effector=self.end_effector,
+            xacro_args=parse_xacro_args(self.xacro_args), end_effector=self.end_effector, palm=self.palm,
         )

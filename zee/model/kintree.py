@@ -5,6 +5,12 @@ Inference (from a start link, the URDF root by default):
 * the **palm** is the first link, walking down from the start, where two or more *moving branches* leave: child
   joints below which a moving joint leads to a link with collision geometry. While only one such branch
   leaves a link, the walk follows it (an arm, a wrist, a mobile base: their joints lie upstream of the palm);
+* unless hands hang below that link on arms: links with two or more moving branches of their own, reached through
+  ARM_JOINTS moving joints or more (a humanoid's pelvis, whose legs and torso branch, carries two hands on its
+  arms; a quadruped's trunk one on its arm). Then the hand is the one below, and with several there is no
+  telling which is meant: `SeveralHands` names their palms, and a start link (``--palm``) chooses. A finger
+  that branches after fewer moving joints is part of the hand (the SCHUNK SVH's ring and little fingers hang
+  from a palm link of their own, one joint from the palm);
 * the **fingers** are the paths from the palm to the leaves below it that pass a moving joint and reach a link
   with geometry after it; each is named after its tip (leaf) link. A path whose moving joints are a strict
   beginning of another finger's (a sensor frame on a middle phalanx) is part of that finger, of two paths with
@@ -21,11 +27,19 @@ from functools import cached_property
 
 from zee.errors import HandDescriptionError
 
+ARM_JOINTS = 2  # moving joints between a branching link and a hand below it that make an arm, not a finger
+
 
 class NotAHand(HandDescriptionError):
     """No link of the tree has two moving chains branching towards geometry: nothing to grasp with."""
 
     code = "not_a_hand"
+
+
+class SeveralHands(HandDescriptionError):
+    """Several hands hang below the start link (a humanoid, a robot with two arms): which one is meant?"""
+
+    code = "several_hands"
 
 
 @dataclass(frozen=True)
@@ -152,7 +166,26 @@ class KinTree:
                 f"not a hand: below '{start or self.root}' no link has two or more moving chains branching "
                 f"towards links with collision geometry (followed {' -> '.join(walked)})"
             )
-        return self._fingers(link)
+        palms = self.palms(link)
+        if len(palms) > 1:
+            raise SeveralHands(f"several hands below '{link}', on arms: palms {', '.join(repr(p) for p in palms)}; "
+                               f"choose one with --palm LINK")
+        return self._fingers(palms[0])
+
+    def palms(self, link: str) -> list[str]:
+        """The palms at branching `link`: those of the hands that hang below it on arms, else `link` itself."""
+        found: list[str] = []
+
+        def walk(at: str, moved: int) -> None:
+            for joint, child in self.children.get(at, []):
+                now = moved + (joint in self.moving)
+                if now >= ARM_JOINTS and len(self.moving_branches(child)) >= 2:
+                    found.extend(self.palms(child))
+                else:
+                    walk(child, now)
+
+        walk(link, 0)
+        return found or [link]
 
     def _fingers(self, palm: str) -> Inference:
         # (tip, moving joints, links with geometry after the first moving joint) of every candidate path
