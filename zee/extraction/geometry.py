@@ -273,6 +273,12 @@ class TipGeometry:
         shapes1, shapes2 = self.shapes[finger1], self.shapes[finger2]
         for k, m in self.hull_contacts(finger1, finger2) if candidates is None else candidates:
             (i, shape1), (j, shape2) = shapes1[k], shapes2[m]
+            if isinstance(shape1, coal.BVHModelBase) or isinstance(shape2, coal.BVHModelBase):
+                # A distance for a mesh: coal's mesh collision test with a margin took seconds on tips a fraction
+                # of a millimetre apart (Unitree's BrainCo fingertips, 2352 triangles each) where this takes 1 ms.
+                if self.signed_distance(i, shape1, j, shape2) <= self.tolerance:
+                    return True
+                continue
             self.queries += 1
             if coal.collide(shape1, self.transform(i), shape2, self.transform(j), request, coal.CollisionResult()):
                 return True
