@@ -195,7 +195,11 @@ class HandModel:
         if srdf_model is not None:
             self.choice = srdf_model.choose(self.tree, end_effector)
         else:
-            inference = self.tree.infer(palm)
+            try:
+                inference = self.tree.infer(palm)
+            except HandDescriptionError as exc:  # not a hand, several hands: of this URDF
+                exc.file = exc.file or str(self.urdf_path)
+                raise
             how = f"chosen with --palm {palm}: " if palm is not None else ""
             self.choice = HandChoice(inference.fingers, None, None, inference.palm,
                                      f"no SRDF: {how}palm '{inference.palm}' inferred from the URDF tree",
