@@ -33,6 +33,18 @@ SRDF = """<?xml version="1.0"?>
 """
 
 
+# The tiny hand with a pad on its left jaw on a joint the URDF locks (lower = upper, as Unitree's BrainCo hands give
+# their fingertip joints): a joint nothing can drive.
+LOCKED_URDF = URDF.replace("</robot>", """  <link name="left_pad"><collision><origin xyz="0 0 0.045"/>
+    <geometry><box size="0.004 0.01 0.005"/></geometry></collision></link>
+  <joint name="left_pad_joint" type="revolute">
+    <parent link="left"/><child link="left_pad"/><axis xyz="0 1 0"/>
+    <limit lower="0.2" upper="0.2" effort="0" velocity="0"/>
+  </joint>
+</robot>
+""")
+
+
 def write_hand(directory: Path, urdf: str = URDF, srdf: str = SRDF) -> tuple[Path, Path]:
     urdf_path, srdf_path = directory / "tiny.urdf", directory / "tiny.srdf"
     urdf_path.write_text(urdf)

@@ -91,6 +91,14 @@ def test_an_inertia_that_is_not_physical_is_balanced_and_named(tmp_path: Path,
     assert physical(np.diag(sim.model.body("j_right_joint").inertia))
 
 
+def test_a_joint_the_urdf_locks_is_simulated_where_it_is_locked(tmp_path: Path) -> None:
+    """MuJoCo refuses a joint range of no width ("range[0] should be smaller than range[1]": Unitree's G1 locks
+    the joints of the hand it does not use). The joint gets a microradian and stays at its locked value."""
+    sim = SimHand(HandModel(*handtext.write_hand(tmp_path, handtext.LOCKED_URDF)), Scene())
+    sim.step(0.5)
+    assert sim.other_joints()["left_pad_joint"][0] == pytest.approx(0.2, abs=1e-5)
+
+
 def test_shipped_scenes_load() -> None:
     assert {"five_finger_cylinder", "parallel_gripper_box"} <= set(shipped_scenes())
     for name in shipped_scenes():

@@ -188,6 +188,20 @@ def test_a_joint_named_as_its_link_is_no_ambiguity(tmp_path: Path) -> None:
     assert {n: hand.joint_tips[n] for n in hand.actuated} == {"left_joint": ("left", "right")}
 
 
+def test_a_joint_the_urdf_locks_is_held_not_actuated(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Equal lower and upper limits (Unitree's BrainCo fingertip joints, 0 and 0): nothing can drive the joint.
+    As an actuated joint it made a tip_flex to where it already was, and a HAL joint that never moves."""
+    urdf, srdf = handtext.write_hand(tmp_path, handtext.LOCKED_URDF)
+    with caplog.at_level("WARNING", logger="zee.model"):
+        hand = HandModel(urdf, srdf)
+    assert "1 joints have equal lower and upper limits, locked: not actuated, held there: left_pad_joint" in caplog.text
+    assert (hand.joint["left_pad_joint"].kind, hand.actuated) == ("passive", ["left_joint"])
+    assert hand.full_positions(hand.open_q)[hand.model.joints[hand.model.getJointId("left_pad_joint")].idx_q] \
+        == pytest.approx(0.2)
+    actions = extract(hand).catalog.actions
+    assert all(set(a.targets) == {"left_joint"} for a in actions), [(a.name, a.targets) for a in actions]
+
+
 def test_palm_is_refused_where_it_cannot_apply(tmp_path: Path) -> None:
     urdf, srdf = handtext.write_hand(tmp_path)
     with pytest.raises(HandDescriptionError, match="no such link"):

@@ -322,6 +322,8 @@ class HandModel:
         joints: list[Joint] = []
         raw: dict[str, Joint] = {}
         unset: list[str] = []  # actuated joints without a velocity or effort limit
+        locked: list[str] = []  # joints whose limits are equal: nothing to drive
+        leaders = {tag.get("joint") for tag in mimic_tags.values()}
         for name in list(self.model.names)[1:]:
             element = urdf_joints[name]
             jtype = element.get("type", "")
@@ -341,6 +343,9 @@ class HandModel:
                 )
             kind: JointKind = ("outside" if name in outside else "mimic" if name in mimic_tags
                     else "passive" if name in passive else "actuated")
+            if kind == "actuated" and lower == upper and name not in leaders:
+                kind = "passive"
+                locked.append(name)
             open_value = min(max(open_values.get(name, 0.0), lower), upper)
             velocity, effort = (_float(limit, a, doc, default=0.0) if limit is not None else 0.0
                                 for a in ("velocity", "effort"))
@@ -351,6 +356,9 @@ class HandModel:
                 velocity if velocity > 0 else DEFAULT_VELOCITY, effort if effort > 0 else DEFAULT_EFFORT,
                 _link_of(element, "parent"), _link_of(element, "child"), open_value,
             )
+        if locked:
+            log.warning("%s: %d joints have equal lower and upper limits, locked: not actuated, held there: %s",
+                        self.urdf_path.name, len(locked), ", ".join(locked))
         if unset:  # one warning for the whole hand, not one per joint
             log.warning("%s: %d actuated joints give no velocity or effort limit (0 or missing): %s; using "
                         "%g rad/s (m/s) and %g N·m (N) there", self.urdf_path.name, len(unset),

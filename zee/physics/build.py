@@ -39,6 +39,7 @@ from zee.model.hand import HandModel
 
 log = logging.getLogger("zee.hal_mujoco")
 
+LOCKED_RANGE = 1e-6  # rad or m: the range MuJoCo is given for a joint whose URDF limits are equal
 KP_ERROR = 0.05  # fraction of the joint range at which the actuator gives its full effort
 TRACK_LAG = 0.01  # fraction of the range a joint may lag behind a ramp at its velocity limit
 MIN_HZ, MAX_HZ = 10.0, 100.0  # bounds of a position loop's natural frequency
@@ -216,7 +217,9 @@ def build_hand(spec: mujoco.MjSpec, hand: HandModel, base_pos: list[float],
         # fight the coupling. Non-linear couplings are clamped to the follower's limits, so those stay.
         linear_mimic = info.coupling is not None and info.coupling.linear is not None
         joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE if linear_mimic else mujoco.mjtLimited.mjLIMITED_TRUE
-        joint.range = [info.lower, info.upper]
+        # MuJoCo needs a range of some width: a joint the URDF locks (lower = upper, Unitree's G1 locks the hand
+        # it does not use so) gets a microradian.
+        joint.range = [info.lower, max(info.upper, info.lower + LOCKED_RANGE)]
         v = model.joints[j].idx_v
         damping = float(model.damping[v]) or (0.0 if info.kind == "actuated" else PASSIVE_DAMPING)
         joint.damping = [damping, 0.0, 0.0]  # MuJoCo 4: [linear, quadratic, cubic] damping
