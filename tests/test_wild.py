@@ -202,6 +202,23 @@ def test_a_joint_the_urdf_locks_is_held_not_actuated(tmp_path: Path, caplog: pyt
     assert all(set(a.targets) == {"left_joint"} for a in actions), [(a.name, a.targets) for a in actions]
 
 
+def test_a_finger_whose_linkage_branches_near_the_palm_stays_in_the_hand(tmp_path: Path) -> None:
+    """An Inspire hand's URDF models its thumb linkage as branches three moving joints, but 4 cm, from the palm:
+    no arm carries a hand there, so the palm stays the palm."""
+    segment = '<collision><origin xyz="0 0 0.005"/><geometry><box size="0.004 0.004 0.01"/></geometry></collision>'
+    revolute = '<axis xyz="0 1 0"/><limit lower="0" upper="1" effort="1" velocity="1"/>'
+    links = "".join(f'<link name="{n}">{segment}</link>' for n in ("thumb_a", "thumb_b", "thumb_c", "thumb_bar"))
+    joints = "".join(f'<joint name="{child}_joint" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
+                     f'<origin xyz="0 0 0.01"/>{revolute}</joint>'
+                     for parent, child in (("palm", "thumb_a"), ("thumb_a", "thumb_b"), ("thumb_b", "thumb_c"),
+                                           ("thumb_b", "thumb_bar")))
+    urdf = tmp_path / "thumb.urdf"
+    urdf.write_text(handtext.URDF.replace("</robot>", links + joints + "</robot>"))
+    hand = HandModel(urdf)
+    assert hand.palm == "palm"
+    assert {"left", "right", "thumb_c"} <= {f.name for f in hand.fingers}
+
+
 def test_palm_is_refused_where_it_cannot_apply(tmp_path: Path) -> None:
     urdf, srdf = handtext.write_hand(tmp_path)
     with pytest.raises(HandDescriptionError, match="no such link"):

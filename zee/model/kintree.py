@@ -6,11 +6,12 @@ Inference (from a start link, the URDF root by default):
   joints below which a moving joint leads to a link with collision geometry. While only one such branch
   leaves a link, the walk follows it (an arm, a wrist, a mobile base: their joints lie upstream of the palm);
 * unless hands hang below that link on arms: links with two or more moving branches of their own, reached through
-  ARM_JOINTS moving joints or more (a humanoid's pelvis, whose legs and torso branch, carries two hands on its
-  arms; a quadruped's trunk one on its arm). Then the hand is the one below, and with several there is no
-  telling which is meant: `SeveralHands` names their palms, and a start link (``--palm``) chooses. A finger
-  that branches after fewer moving joints is part of the hand (the SCHUNK SVH's ring and little fingers hang
-  from a palm link of their own, one joint from the palm);
+  ARM_JOINTS moving joints or more and ARM_LENGTH of joint offsets or more (a humanoid's pelvis, whose legs and
+  torso branch, carries two hands on its arms; a quadruped's trunk one on its arm). Then the hand is the one
+  below, and with several there is no telling which is meant: `SeveralHands` names their palms, and a start
+  link (``--palm``) chooses. A finger that branches nearer is part of the hand (the SCHUNK SVH's ring and little
+  fingers hang from a palm link of their own, one joint from the palm; an Inspire thumb's linkage bars branch
+  three joints but 4 cm from it);
 * the **fingers** are the paths from the palm to the leaves below it that pass a moving joint and reach a link
   with geometry after it; each is named after its tip (leaf) link. A path whose moving joints are a strict
   beginning of another finger's (a sensor frame on a middle phalanx) is part of that finger, of two paths with
@@ -20,6 +21,7 @@ Inference (from a start link, the URDF root by default):
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -27,7 +29,10 @@ from functools import cached_property
 
 from zee.errors import HandDescriptionError
 
-ARM_JOINTS = 2  # moving joints between a branching link and a hand below it that make an arm, not a finger
+# What makes the chain from a branching link to a hand below it an arm, not a finger: its moving joints, and the
+# length of its joint offsets (a finger is rarely 15 cm long from the palm; an arm, even a small humanoid's, is more).
+ARM_JOINTS = 2
+ARM_LENGTH = 0.15  # m
 
 
 class NotAHand(HandDescriptionError):
@@ -68,13 +73,15 @@ class KinTree:
     moving: set[str]
     geometry: set[str]
     leader: dict[str, str] = field(default_factory=dict)
+    offset: dict[str, float] = field(default_factory=dict)  # joint -> length of its origin's translation (m)
 
     @classmethod
     def from_urdf(cls, root: ET.Element) -> KinTree:
         links = [e.get("name", "") for e in root.findall("link")]
-        joints, moving, leader = {}, set(), {}
+        joints, moving, leader, offset = {}, set(), {}, {}
         for e in root.findall("joint"):
             name = e.get("name", "")
+            offset[name] = _length((origin.get("xyz") or "") if (origin := e.find("origin")) is not None else "")
             parent, child = e.find("parent"), e.find("child")
             joints[name] = ("" if parent is None else parent.get("link", ""),
                             "" if child is None else child.get("link", ""))
@@ -83,7 +90,7 @@ class KinTree:
             if (mimic := e.find("mimic")) is not None and mimic.get("joint"):
                 leader[name] = mimic.get("joint", "")
         geometry = {e.get("name", "") for e in root.findall("link") if e.find("collision") is not None}
-        return cls(links, joints, moving, geometry, leader)
+        return cls(links, joints, moving, geometry, leader, offset)
 
     @cached_property
     def parent(self) -> dict[str, tuple[str, str]]:
@@ -176,15 +183,15 @@ class KinTree:
         """The palms at branching `link`: those of the hands that hang below it on arms, else `link` itself."""
         found: list[str] = []
 
-        def walk(at: str, moved: int) -> None:
+        def walk(at: str, moved: int, length: float) -> None:
             for joint, child in self.children.get(at, []):
-                now = moved + (joint in self.moving)
-                if now >= ARM_JOINTS and len(self.moving_branches(child)) >= 2:
+                now, far = moved + (joint in self.moving), length + self.offset.get(joint, 0.0)
+                if now >= ARM_JOINTS and far >= ARM_LENGTH and len(self.moving_branches(child)) >= 2:
                     found.extend(self.palms(child))
                 else:
-                    walk(child, now)
+                    walk(child, now, far)
 
-        walk(link, 0)
+        walk(link, 0, 0.0)
         return found or [link]
 
     def _fingers(self, palm: str) -> Inference:
@@ -226,3 +233,13 @@ class KinTree:
             raise NotAHand(f"not a hand: fewer than two fingers branch from '{palm}' "
                            f"({'; '.join(f'{t}: {why}' for t, why in dropped) or 'no candidate'})")
         return Inference(palm, tuple(fingers), tuple(dropped))
+
+
+def _length(xyz: str) -> float:
+    """Length of a URDF origin's translation ("x y z"); 0 where it is missing or not three numbers (urdfdom
+    reports a malformed one when the model is built)."""
+    try:
+        x, y, z = (float(v) for v in xyz.split())
+    except ValueError:
+        return 0.0
+    return math.sqrt(x * x + y * y + z * z)
