@@ -222,12 +222,13 @@ def test_no_actions_is_an_error_not_an_empty_catalog(capsys: pytest.CaptureFixtu
 
 
 @pytest.mark.parametrize("module", ["services.extractor.service", "services.hal_dummy.service",
-                                    "services.hal_heri.service"])
+                                    "services.hal_heri.service", "services.hal_mujoco.service",
+                                    "services.hal_robotiq.service"])
 def test_services_take_the_hand_input_options(module: str) -> None:
     import importlib
 
     service = importlib.import_module(module)
     parser = service.build_parser()
-    options = HandOptions(("a", "b"), ("x:=1", "y:=two"), "ee")
+    options = HandOptions(("a", "b"), ("x:=1", "y:=two"), "ee", "palm_link")
     hand = [] if module.endswith("hal_heri.service") else ["h=hand.urdf"]
     assert HandOptions.from_args(parser.parse_args([*hand, *options.argv()])) == options
