@@ -26,7 +26,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from zee.errors import HandDescriptionError, UnknownReference, ZeeError
-from zee.model.kintree import ChainSpec, KinTree, NotAHand
+from zee.model.kintree import ChainSpec, KinTree, NotAHand, SeveralHands
 from zee.model.xmlfile import XmlDocument
 
 
@@ -263,6 +263,8 @@ def _carries_a_hand(tree: KinTree, link: str) -> bool:
         tree.infer(link)
     except NotAHand:
         return False
+    except SeveralHands:  # hands, even
+        return True
     return True
 
 
