@@ -7,6 +7,8 @@ states let its goals in before its liveliness token reaches the commander."""
 
 from __future__ import annotations
 
+import itertools
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,7 +18,7 @@ import pytest
 import zenoh
 from conftest import eventually, extraction, load_hand
 
-from schemas.messages import GoalStatus, GraspGoal
+from schemas.messages import GoalStatus, GraspGoal, HandState
 from services.commander.service import CommanderService, HandSlot, group_by_link
 from services.hal_dummy.service import DummyHal
 from zee import bus
@@ -100,6 +102,40 @@ def test_a_goal_sent_before_the_commander_has_news_of_the_hal_waits_for_its_stat
             assert refused.value.code == ErrorCode.NO_HAL
             client.close()
         finally:
+            commander.close()
+
+
+def test_a_goal_sent_while_the_hals_session_is_asked_waits_for_the_answer() -> None:
+    """States from a session the commander does not know yet count once hal/info named it (or did not answer:
+    1.2 s of tries). Under two CPU hogs CI sent a goal to a HAL without hal/info (test_stall's ghost) whose
+    token reached the client 0.8 s before the commander, and the old 2 s wait ended before the answer. Here
+    neither token nor hal/info ever comes: the goal must wait for the tries to end, not be refused at once."""
+    port = bus.free_port()
+    keys = bus.KeySpace().hand(HAND)
+    with (bus.open_session(bus.peer_config([bus.loopback(port)])) as session, description_served(port),
+          bus.open_session(bus.peer_config(connect=[bus.loopback(port)])) as ghost):
+        commander = CommanderService(session, bus.KeySpace())
+        stop = threading.Event()
+        names = load_hand(f"bundled:{HAND}").actuated
+        publisher = bus.MsgPublisher(ghost, keys.state)
+
+        def play() -> None:
+            for seq in itertools.count():
+                if stop.wait(0.005):
+                    return
+                publisher.put(HandState(HAND, seq, time.time_ns(), names, [0.0] * len(names)))
+
+        player = threading.Thread(target=play, daemon=True)
+        try:
+            assert eventually(lambda: (s := commander.slots.get(HAND)) is not None and s.controller is not None,
+                              timeout=20)
+            player.start()
+            with HandClient(session, HAND) as client:
+                client.send(GraspGoal("trig", ["index"], closure=10.0))  # raises no_hal if refused
+        finally:
+            stop.set()
+            player.join()
+            publisher.close()
             commander.close()
 
 

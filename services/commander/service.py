@@ -59,6 +59,9 @@ RESULTS_KEPT = 1000  # finished goals whose result a late `get` can still fetch,
 STALE_S = 0.1  # no state for this long (and 5 periods at least): stop streaming to that hand
 STALE_PERIODS = 5
 FIRST_STATE_WAIT_S = 0.5  # a grasp for a hand not heard from yet, or silent, waits this long for a fresh state
+# ... and up to this long while the HAL's session is asked (hal/info: three tries; a HAL that serves no hal/info
+# is known not to in 1.2 s): within a client's 5 s for an answer.
+LEARN_WAIT_S = 4.0
 HAL_STALE_S = 2.0  # a goal whose HAL sends no state for this long (its token alive or not) is aborted
 SELF_STALL_S = 0.5  # the control loop did not run for this long: this commander was stalled, not its HALs
 RECOVERY_S = 2.0  # ... and a HAL token lost then counts as lost only if the HAL stays silent this long
@@ -582,7 +585,7 @@ class CommanderService:
 
     def _await_fresh_state(self, slot: HandSlot) -> None:
         """If no state came yet from the hand's HAL, or its states stopped: read them now, and wait a little
-        for a fresh one (FIRST_STATE_WAIT_S; longer while a live HAL's session is still being learnt).
+        for a fresh one (FIRST_STATE_WAIT_S; up to LEARN_WAIT_S while the HAL's session is still being learnt).
 
         Just after this commander or the HAL (re)started, the client may have news of the HAL before this
         commander: its token and its first states may still be on their way here, or the HAL may still be
@@ -590,14 +593,19 @@ class CommanderService:
         """
         assert slot.controller is not None
         start = time.monotonic()
+        deadline = start + FIRST_STATE_WAIT_S
         while True:
             self.states.drain_latest(self._observe)
             now = time.monotonic()
             if slot.controller.measured is not None and not slot.stale(now):
                 return
-            # Its states are taken once hal/info has named the HAL's session: that query may still be on its way.
-            learning = self.presence.is_alive(slot.hand) and slot.hal_session is None
-            if now - start >= FIRST_STATE_WAIT_S + (1.5 if learning else 0.0):
+            # Its states are taken once hal/info has named the HAL's session (or not answered): while that is
+            # asked, for a live HAL or for states from a session not known yet, its answer is waited for too.
+            asking = slot.hal_session is None and (self.presence.is_alive(slot.hand)
+                                                   or 0 <= now - slot.learning_at < LEARN_WAIT_S)
+            if asking:
+                deadline = min(max(deadline, now + FIRST_STATE_WAIT_S), start + LEARN_WAIT_S)
+            if now >= deadline:
                 return
             time.sleep(0.005)
 
