@@ -266,9 +266,9 @@ class TipGeometry:
         return found
 
     def touching(self, finger1: str, finger2: str, candidates: list[tuple[int, int]] | None = None) -> bool:
-        """Whether the tips overlap or are within the contact tolerance (a collision test: cheaper than a distance).
-        Mesh tips are first tested as convex hulls, which contain them: hulls apart means meshes apart
-        (`candidates`: `hull_contacts` of the two, when known)."""
+        """Whether the tips overlap or are within the contact tolerance: a collision test for primitives (cheaper
+        than a distance), a distance for a mesh (see below). Mesh tips are first tested as convex hulls, which
+        contain them: hulls apart means meshes apart (`candidates`: `hull_contacts` of the two, when known)."""
         request = self._collision_request
         shapes1, shapes2 = self.shapes[finger1], self.shapes[finger2]
         for k, m in self.hull_contacts(finger1, finger2) if candidates is None else candidates:

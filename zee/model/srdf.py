@@ -264,7 +264,7 @@ def _carries_a_hand(tree: KinTree, link: str) -> bool:
     except NotAHand:
         return False
     except SeveralHands:  # hands, even
-        return True
+        pass
     return True
 
 
