@@ -54,6 +54,16 @@ def idle_fraction(seconds: float) -> float:
     return (spent[3] + spent[4]) / max(sum(spent), 1)  # idle, iowait
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Let libraries do their once-per-machine setup before any test: on a fresh machine (a new HOME), matplotlib
+    builds its font cache by running `fc-list` at its first import, which would fail the first fast test that
+    draws as one that "starts a process"."""
+    try:
+        import matplotlib.font_manager  # noqa: F401
+    except ImportError:
+        pass
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     items.sort(key=tier)  # stable: within a tier, the files' order
     for item in items:  # pytest-xdist's unit of work (--dist loadgroup): one file's tests of one tier
