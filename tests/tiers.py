@@ -14,6 +14,7 @@ the tiers' order: the fast tier is dealt out first, and a module's stack or cach
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import time
@@ -58,10 +59,8 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     """Let libraries do their once-per-machine setup before any test: on a fresh machine (a new HOME), matplotlib
     builds its font cache by running `fc-list` at its first import, which would fail the first fast test that
     draws as one that "starts a process"."""
-    try:
+    with contextlib.suppress(ImportError):
         import matplotlib.font_manager  # noqa: F401
-    except ImportError:
-        pass
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
