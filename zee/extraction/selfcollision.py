@@ -31,6 +31,7 @@ from zee.extraction.geometry import TipGeometry, Witness, convex
 
 PATH_SAMPLES = 20  # intervals along open → pose when a path is checked (21 poses)
 BISECTIONS = 12
+VERDICT_POSES = 20_000  # poses whose pair verdicts are kept (a few hundred bytes each)
 
 Pair = tuple[int, int]
 
@@ -78,6 +79,7 @@ class SelfCollision:
         self._meshes_met: set[Pair] = set()  # mesh pairs whose exact shapes collided when last measured
         self._separated_by: dict[Pair, int] = {}  # mesh pairs: the mesh that, against the other's hull, was apart
         self._mesh_depths: dict[tuple[Pair, float, bytes, bytes], float] = {}
+        self._verdicts: dict[bytes, dict[Pair, float | None]] = {}  # per pose (blocked_at)
         # Pinocchio joints whose motion moves each geometry (its joint and the joint's ancestors).
         self._ancestors = [set(_ancestors(hand.model.parents, g.parentJoint)) for g in objects]
         posed.set_configuration(hand.open_q)
@@ -204,15 +206,25 @@ class SelfCollision:
             return at_least
         return hull_depth
 
-    def deepest(self, pairs: list[Pair]) -> tuple[Pair, float] | None:
+    def deepest(self, pairs: list[Pair], known: dict[Pair, float | None] | None = None) -> tuple[Pair, float] | None:
         """A pair overlapping more than half the tolerance at the current configuration, or None.
 
         Pairs with room left by an earlier measurement (see `clearance`) are not measured again; every other
-        pair's measurement is kept as a certificate."""
+        pair's measurement is kept as a certificate. `known`: verdicts at this configuration (the depth of a
+        blocking pair, None for one that does not block), used in place of measuring and extended."""
+        known = {} if known is None else known
         full, clearance, half = self.posed.full, self.clearance, self.tolerance / 2
-        near = self.near(pairs)
-        for p, room in zip(near, clearance.bounds(near, full), strict=True):
-            if room > SLACK:
+        unknown = [p for p in pairs if p not in known]
+        near = self.near(unknown)
+        rooms = dict(zip(near, clearance.bounds(near, full), strict=True))
+        for p in pairs:
+            if p in known:
+                if (verdict := known[p]) is not None:
+                    return p, verdict
+                continue
+            known[p] = None
+            room = rooms.get(p)
+            if room is None or room > SLACK:
                 continue
             distance = self.hull_distance(p)
             if distance >= -half:  # the hulls, which contain the shapes, overlap by half the tolerance at most
@@ -220,6 +232,7 @@ class SelfCollision:
                 continue
             d = self.depth(p, half, distance)
             if d > half:
+                known[p] = d
                 return p, d  # the first in pair order: enough to block, and cheaper than the deepest
         return None
 
@@ -247,8 +260,17 @@ class SelfCollision:
     # ------------------------------------------------------------------------------------------ paths
 
     def blocked_at(self, q_act: np.ndarray, pairs: list[Pair]) -> tuple[Pair, float] | None:
+        """`deepest` at `q_act`. Verdicts are kept per pose: searches check the same poses again (the same
+        path for every pair of a one-actuator hand, starts that end on the same joint limits)."""
+        known = self._verdicts.get(key := q_act.tobytes())
+        if known is None:
+            if len(self._verdicts) >= VERDICT_POSES:
+                self._verdicts.clear()
+            known = self._verdicts[key] = {}
+        if known.keys() >= set(pairs):
+            return next(((p, d) for p in pairs if (d := known[p]) is not None), None)
         self.posed.set_configuration(q_act)
-        return self.deepest(pairs)
+        return self.deepest(pairs, known)
 
     def free_until(self, start: np.ndarray, pose: np.ndarray, pairs: list[Pair]) -> tuple[float, Block | None]:
         """How far along start → pose (fraction) the hand moves before a pair blocks, bisected; 1.0 if never."""
