@@ -33,6 +33,11 @@ CASES: dict[str, tuple[str, str, type[errors.ZeeError], str]] = {
     "missing mesh": (URDF.replace('<box size="0.005 0.01 0.04"/>', MESH, 1), SRDF, errors.MissingMesh,
                      "missing_tip.stl"),
     "srdf not xml": (URDF, "<robot><group>", errors.XmlSyntaxError, "tiny.srdf"),
+    # A Barrett BH282 description joins its hand to the base twice; Pinocchio built the hand's subtree twice and
+    # zee crashed on the duplicated joint names.
+    "link with two parents": (URDF.replace("</robot>", '<joint name="again" type="fixed"><parent link="palm"/>'
+                                           '<child link="left"/></joint></robot>'), SRDF, errors.HandDescriptionError,
+                              "link 'left' is the child of two joints, 'left_joint' and 'again'"),
 }
 
 
@@ -91,7 +96,7 @@ def test_missing_file(tmp_path: Path) -> None:
 
 
 @pytest.mark.process
-@pytest.mark.parametrize("case", ["xml syntax", "missing mesh", "mimic cycle"])
+@pytest.mark.parametrize("case", ["xml syntax", "missing mesh", "mimic cycle", "link with two parents"])
 def test_cli_exits_nonzero_and_writes_nothing(case: str, tmp_path: Path) -> None:
     urdf, srdf, _, text = CASES[case]
     paths = write_hand(tmp_path, urdf, srdf)

@@ -49,7 +49,7 @@ from zee.model.kintree import ChainSpec, KinTree
 from zee.model.packages import PackageIndex
 from zee.model.srdf import HandChoice, Srdf
 from zee.model.srdfwriter import write_srdf
-from zee.model.urdferrors import captured_stderr, explain
+from zee.model.urdferrors import captured_stderr, check_single_parents, explain
 from zee.model.xacrofile import BadXacroArgument, check_declared, expand, is_xacro
 from zee.model.xmlfile import XmlDocument, parse_xml, read_text
 
@@ -157,6 +157,7 @@ class HandModel:
         self.urdf_sha256 = hashlib.sha256(urdf_text.encode()).hexdigest()
         udoc = _parsed(urdf_text, self.urdf_path)
         limits.check_counts(udoc)  # before Pinocchio, whose memory grows with the cube of the joint count
+        check_single_parents(udoc)
         self.name = udoc.root.get("name", self.urdf_path.stem)
 
         urdf_joints = _urdf_joints(udoc)

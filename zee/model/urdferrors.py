@@ -63,3 +63,17 @@ def explain(exc: Exception, doc: XmlDocument, stderr_text: str) -> InvalidUrdf:
                 return InvalidUrdf(f"Pinocchio cannot load it: {problem}", doc.path, doc.line(element),
                                    f"{kind.lower()} '{name}'")
     return InvalidUrdf(f"Pinocchio cannot load it: {problem}", doc.path)
+
+
+def check_single_parents(doc: XmlDocument) -> None:
+    """InvalidUrdf for a link that is the child of two joints. urdfdom keeps the last one, Pinocchio builds the
+    subtree below it twice (every joint name in it appearing twice), and nothing later can tell which is meant."""
+    parent_of: dict[str, str] = {}
+    for joint in doc.root.findall("joint"):
+        child = joint.find("child")
+        link = child.get("link", "") if child is not None else ""
+        name = joint.get("name", "")
+        if link in parent_of:
+            raise InvalidUrdf(f"link '{link}' is the child of two joints, '{parent_of[link]}' and '{name}': a link has "
+                              "one parent joint (remove or rename one)", doc.path, doc.line(joint), f"joint '{name}'")
+        parent_of[link] = name
