@@ -380,3 +380,24 @@ def test_inference_finds_the_fingertips_the_curated_srdfs_give(name: str) -> Non
     inferred, given = HandModel(urdf), HandModel(urdf, srdf)
     assert sorted(f.fingertip for f in inferred.fingers) == sorted(f.fingertip for f in given.fingers)
     assert inferred.outside == given.outside == []
+
+
+def test_a_hand_is_checked_against_its_arm_not_the_rest_of_the_robot(tmp_path: Path) -> None:
+    """An iCub's hand, hanging at the zero pose of its arm, touched its thigh: the thigh stopped the little finger
+    and ruled out three pinches. Where a leg is relative to the hand depends on joints zee holds at an arbitrary
+    value; the hand is checked against itself and the arm that carries it (and what is fixed to that arm)."""
+    foot = ('<link name="foot"><collision><geometry><box size="0.01 0.01 0.01"/></geometry></collision></link>'
+            '<joint name="ankle" type="fixed"><parent link="leg02"/><child link="foot"/>'
+            '<origin xyz="-0.1 0 0.125"/></joint>'  # between the jaws of the gripper on the arm, at the zero pose
+            '<link name="cover"><collision><geometry><box size="0.01 0.01 0.01"/></geometry></collision></link>'
+            '<joint name="cover_joint" type="fixed"><parent link="r_arm1"/><child link="cover"/>'
+            '<origin xyz="0 0.05 0"/></joint>')
+    urdf = tmp_path / "robot.urdf"
+    urdf.write_text(robot(("r_",), legs=1).replace("</robot>", foot + "</robot>"))
+    hand = HandModel(urdf, palm="r_palm")
+    links = {frozenset(hand.model.frames[hand.geom.geometryObjects[i].parentFrame].name for i in p)
+             for p in hand.collision_pairs}
+    assert not any("foot" in p or "leg01" in p or "leg02" in p for p in links)
+    assert {frozenset(("r_left", "r_arm1")), frozenset(("r_left", "cover"))} <= links  # the arm and its cover stay
+    catalog = extract(hand).catalog
+    assert [a.elements for a in catalog.actions if isinstance(a, PinchTight)] == [["r_left", "r_right"]]

@@ -552,12 +552,26 @@ class HandModel:
         self.closed_q = np.array([self.joint[n].closed for n in self.actuated])
 
     def _collision_pairs(self, srdf: Srdf | None) -> list[tuple[int, int]]:
-        """All geometry pairs with a hand link, except same or adjacent bodies (adjacent across links without
-        geometry, as MoveIt takes them) and pairs the SRDF disables."""
+        """All geometry pairs of a hand link with a hand link or a link of the arm carrying the hand, except same
+        or adjacent bodies (adjacent across links without geometry, as MoveIt takes them) and pairs the SRDF
+        disables.
+
+        The carrier is the palm's ancestors and what is fixed to them: the rest of a robot (a humanoid's legs, its
+        other arm, its head) hangs from joints outside the hand, which zee holds at their open (often zero) value,
+        so where it is relative to the hand says nothing about the hand (an iCub's thigh touched its hanging
+        hand at the zero pose and stopped its little finger)."""
         objects = self.geom.geometryObjects
         link_of = [self.model.frames[g.parentFrame].name for g in objects]
         disabled = srdf.disabled if srdf is not None else set()
         with_geometry = {g.parentJoint for g in objects}
+        carrier = set(self.tree.ancestors(self.palm))
+        fixed_to = list(carrier)
+        while fixed_to:
+            for joint, child in self.tree.children.get(fixed_to.pop(), []):
+                if joint not in self.tree.moving and child not in carrier and child not in self.hand_links:
+                    carrier.add(child)
+                    fixed_to.append(child)
+        near = self.hand_links | carrier
 
         def body_parent(joint: int) -> int:
             """The nearest ancestor body that has geometry: links without any do not separate neighbours."""
@@ -576,6 +590,8 @@ class HandModel:
                     continue
                 if link_of[a] not in self.hand_links and link_of[b] not in self.hand_links:
                     continue  # arm, wrist or base against each other: held still, never a hand's contact
+                if link_of[a] not in near or link_of[b] not in near:
+                    continue
                 pairs.append((a, b))
         return pairs
 
