@@ -143,3 +143,20 @@ def test_xacro_input_is_expanded(tmp_path: Path) -> None:
     broken.write_text(xacro_text.replace('side="right"', 'sid="right"'))
     with pytest.raises(errors.XmlSyntaxError, match="xacro failed"):
         HandModel(broken, srdf)
+
+
+def test_the_open_state_is_the_srdfs_and_an_unknown_one_is_refused(tmp_path: Path) -> None:
+    """Kinova's MoveIt SRDF names its open state "Open": the default "open" takes it (before, the open pose
+    silently came from the limits). A name the SRDF lacks was silently ignored; now it is an error naming them."""
+    srdf = SRDF.replace("</robot>", '<group_state name="Open" group="fingers"><joint name="left_joint" value="0.005"/>'
+                        '</group_state><group_state name="Close" group="fingers"><joint name="left_joint" '
+                        'value="0.02"/></group_state></robot>')
+    paths = write_hand(tmp_path, URDF, srdf)
+    assert HandModel(*paths).open_q.tolist() == [0.005]
+    assert HandModel(*paths, open_state="Close").open_q.tolist() == [0.02]
+    with pytest.raises(errors.HandDescriptionError) as unknown:
+        HandModel(*paths, open_state="nosuch")
+    assert unknown.value.problem == ("--open-state nosuch: the SRDF has no group_state of that name "
+                                     "(it has: Close, Open)")
+    with pytest.raises(errors.HandDescriptionError, match="there is no SRDF to take it from"):
+        HandModel(paths[0], None, open_state="Close")

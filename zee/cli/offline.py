@@ -150,7 +150,8 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--explain", action="store_true", help="also list the rejected candidates and why")
     p.add_argument("--hand", metavar="ID", help="hand id to put in the catalog (default: the URDF robot name)")
     p.add_argument("--open-state", default="open", metavar="NAME",
-                   help="SRDF group_state used as the open pose (default: open; else zero clamped to limits)")
+                   help="SRDF group_state used as the open pose (default: open, in any case; without one, zero "
+                   "clamped to the limits)")
     p.add_argument("--contact-tolerance", type=_tolerance, default=DEFAULT_CONTACT_TOLERANCE, metavar="M",
                    help="shapes closer than this touch, and no two links may overlap by more (metres, default "
                    f"{DEFAULT_CONTACT_TOLERANCE}: parallel-gripper pads that close onto each other pinch tightly)")

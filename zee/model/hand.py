@@ -177,6 +177,7 @@ class HandModel:
                                        "with --end-effector)", self.srdf_path)
         if palm is not None and palm not in self.links:
             raise HandDescriptionError(f"--palm {palm}: no such link in the URDF", self.urdf_path)
+        open_state = self._open_state(srdf_model, open_state)
 
         xml = ET.tostring(udoc.root, encoding="unicode")
         self.urdf_xml = xml  # expanded, meshes resolved: what Pinocchio loaded (an independent check reloads it)
@@ -236,6 +237,20 @@ class HandModel:
             srdf_text = write_srdf(self)
         self.srdf_text = srdf_text
         self.srdf_sha256 = hashlib.sha256(srdf_text.encode()).hexdigest()
+
+    def _open_state(self, srdf: Srdf | None, name: str) -> str:
+        """The SRDF group_state that is the open pose: `name`, which the SRDF must have unless it is the default
+        "open" (then matched in any case: MoveIt configurations often say "Open"; without one, the open pose comes
+        from the limits)."""
+        states = srdf.group_states if srdf is not None else {}
+        if name in states:
+            return name
+        if name == "open":
+            return next((state for state in states if state.lower() == "open"), name)
+        if srdf is None:
+            raise HandDescriptionError(f"--open-state {name}: there is no SRDF to take it from", self.urdf_path)
+        raise HandDescriptionError(f"--open-state {name}: the SRDF has no group_state of that name (it has: "
+                                   f"{', '.join(sorted(states)) or 'none'})", self.srdf_path)
 
     def _read_files(self, packages: PackageIndex, args: dict[str, str]) -> tuple[str, str | None]:
         """The URDF and SRDF texts, `.xacro` ones expanded; BadXacroArgument for an argument no file declares."""
