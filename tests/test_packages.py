@@ -5,8 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from handtext import SRDF, URDF, box_stl, write_hand
 
+from zee.errors import MissingMesh
 from zee.model import packages as packages_module
+from zee.model.hand import HandModel
 from zee.model.packages import PackageIndex
 
 
@@ -44,3 +47,25 @@ def test_each_package_lookup_is_made_once_per_index(tmp_path: Path, monkeypatch:
     (where / "package.xml").write_text("<package format='3'><name>renamed</name></package>")
     assert index.find("finger_lib", near) == where  # this index keeps its answer ...
     assert PackageIndex.from_env().find("renamed", near) == where  # ... a new one sees the change
+
+
+def test_a_mesh_missing_from_the_package_is_looked_for_in_the_folder_of_its_name(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """robotology/icub-models: `package://iCub/meshes/...` names meshes kept in a folder `iCub` with no package.xml,
+    beside `iCub_manual`, whose package.xml is named iCub and wins the lookup. zee said only "not found"."""
+    for variable in ("ROS_PACKAGE_PATH", "AMENT_PREFIX_PATH"):
+        monkeypatch.delenv(variable, raising=False)
+    manual = package(tmp_path / "models" / "tiny_manual", "tiny")
+    (tmp_path / "models" / "tiny" / "meshes").mkdir(parents=True)
+    (tmp_path / "models" / "tiny" / "meshes" / "tip.stl").write_text(box_stl((0.005, 0.01, 0.04)))
+    robots = tmp_path / "models" / "tiny" / "robots"
+    robots.mkdir()
+    urdf = URDF.replace('<box size="0.005 0.01 0.04"/>', '<mesh filename="package://tiny/meshes/tip.stl"/>', 1)
+    hand = HandModel(*write_hand(robots, urdf, SRDF))
+    assert [g.meshPath for g in hand.geom.geometryObjects if g.meshPath.endswith(".stl")] == [
+        str(tmp_path / "models" / "tiny" / "meshes" / "tip.stl")]
+    with pytest.raises(MissingMesh) as missing:
+        HandModel(*write_hand(robots, urdf.replace("tip.stl", "gone.stl"), SRDF))
+    assert missing.value.problem == (f"mesh file 'package://tiny/meshes/gone.stl' not found (package 'tiny' is "
+                                     f"{manual}; give the right one with --package-path DIR)")

@@ -294,7 +294,8 @@ class HandModel:
                 where = f"link '{link.get('name')}'"
                 path = find_mesh(filename, base, packages, self.urdf_path, doc.line(mesh), where)
                 if path is None:
-                    raise MissingMesh(f"mesh file '{filename}' not found", self.urdf_path, doc.line(mesh), where)
+                    said = _package_said(filename, packages, self.urdf_path)
+                    raise MissingMesh(f"mesh file '{filename}' not found{said}", self.urdf_path, doc.line(mesh), where)
                 if (absent := _no_mesh_inside(path)) is not None:
                     raise MissingMesh(f"mesh file '{filename}' ({path}) {absent}", self.urdf_path, doc.line(mesh),
                                       where)
@@ -780,6 +781,14 @@ def _no_mesh_inside(path: Path) -> str | None:
     return None
 
 
+def _package_said(filename: str, packages: PackageIndex, urdf: Path) -> str:
+    """For a missing `package://` mesh: where its package was found, so a user can tell a wrong one."""
+    if not filename.startswith("package://"):
+        return ""
+    package = filename[len("package://"):].partition("/")[0]
+    return f" (package '{package}' is {packages.find(package, urdf)}; give the right one with --package-path DIR)"
+
+
 def find_mesh(
     filename: str, base: Path, packages: PackageIndex, urdf: Path, line: int | None, where: str
 ) -> Path | None:
@@ -788,7 +797,11 @@ def find_mesh(
     if filename.startswith("package://"):
         package, _, rest = filename[len("package://"):].partition("/")
         path = packages.resolve(package, rest, urdf, line, where)
-        return path if path.is_file() else None
+        if path.is_file():
+            return path
+        # iCub's meshes are in a folder named iCub beside iCub_manual, whose package.xml is named iCub.
+        return next((other for folder in packages.folders_named(package, urdf) if (other := folder / rest).is_file()),
+                    None)
     if filename.startswith("file://"):
         path = Path(filename[len("file://"):])
     else:

@@ -116,6 +116,11 @@ class PackageIndex:
             by_folder = by_folder or (directory if directory.name == name else None)
         return by_folder
 
+    def folders_named(self, name: str, near: Path) -> list[Path]:
+        """The folders around `near` named `name`, with or without a package.xml (a second place to look for a
+        package's file when the package found lacks it)."""
+        return [directory for directory in neighbourhood(near) if directory.name == name]
+
     def searched(self, near: Path | None = None) -> str:
         """The places `find` looks in, for an error message."""
         places = [f"--package-path {p}" for p in self.package_paths]
