@@ -86,8 +86,9 @@ class Checker:
         return np.linalg.norm(centres[index[:, 0]] - centres[index[:, 1]], axis=1) - radius[index].sum(axis=1)
 
     def depth(self, a: int, b: int, tolerance: float = 0.0) -> float:
-        """Hull overlap; with a mesh and more than `tolerance` of it, the exact meshes decide: apart → 0, apart
-        after moving one by `tolerance` along their mean contact normal → `tolerance`."""
+        """Hull overlap; with a mesh and more than `tolerance` of it, the exact meshes decide: apart → 0; else the
+        shortest translation tried that separates them (a quarter, half or all of `tolerance`, along their mean
+        contact normal or one contact's), which bounds their penetration depth; none → the hull overlap."""
         result = coal.DistanceResult()
         coal.distance(self.hull[a], self._tf(a), self.hull[b], self._tf(b), self.request, result)
         depth = -result.min_distance
@@ -95,18 +96,24 @@ class Checker:
         if depth <= tolerance or not meshes:
             return depth
         request = coal.CollisionRequest()
-        request.num_max_contacts = 16
+        request.num_max_contacts = 64
         contacts = coal.CollisionResult()
         if not coal.collide(self.exact[a], self._tf(a), self.exact[b], self._tf(b), request, contacts):
             return 0.0
-        normal = np.sum([contacts.getContact(k).normal for k in range(contacts.numContacts())], axis=0)
-        if np.linalg.norm(normal) < 1e-12:
-            return depth
-        moved = coal.Transform3s(self._tf(b))
-        moved.setTranslation(self._tf(b).getTranslation() + tolerance * normal / np.linalg.norm(normal))
-        if not coal.collide(self.exact[a], self._tf(a), self.exact[b], moved, coal.CollisionRequest(),
-                            coal.CollisionResult()):
-            return tolerance
+        normals = [np.array(contacts.getContact(k).normal) for k in range(contacts.numContacts())]
+        directions: list[np.ndarray] = []
+        for n in [np.sum(normals, axis=0), *normals]:  # a wedged link may come free along one contact's normal only
+            length = float(np.linalg.norm(n))
+            if length > 1e-12 and all(float(d @ n) < 0.99 * length for d in directions):
+                directions.append(n / length)
+        start = self._tf(b).getTranslation()
+        for shift in (tolerance / 4, tolerance / 2, tolerance):
+            for n in directions[:9]:
+                moved = coal.Transform3s(self._tf(b))
+                moved.setTranslation(start + shift * n)
+                if not coal.collide(self.exact[a], self._tf(a), self.exact[b], moved, coal.CollisionRequest(),
+                                    coal.CollisionResult()):
+                    return shift
         return depth
 
     def distance(self, a: int, b: int) -> float:

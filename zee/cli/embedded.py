@@ -194,7 +194,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     task = progress.add_task("grasps", total=len(goals))
                     for goal in goals:
                         what = f"{goal.action} {' '.join(goal.elements)} " + (
-                            f"to {goal.aperture * 1000:.0f} mm" if goal.aperture is not None
+                            f"to {goal.aperture * 1000:.1f} mm" if goal.aperture is not None
                             else f"{goal.closure:.0f} %")
                         progress.update(task, description=what)
                         start = time.monotonic()
