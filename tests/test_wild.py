@@ -401,3 +401,17 @@ def test_a_hand_is_checked_against_its_arm_not_the_rest_of_the_robot(tmp_path: P
     assert {frozenset(("r_left", "r_arm1")), frozenset(("r_left", "cover"))} <= links  # the arm and its cover stay
     catalog = extract(hand).catalog
     assert [a.elements for a in catalog.actions if isinstance(a, PinchTight)] == [["r_left", "r_right"]]
+
+
+def test_an_inferred_finger_is_named_after_its_fingertip(tmp_path: Path) -> None:
+    """The PR2's right gripper finger ends in a frame, r_gripper_l_finger_tip_frame, hung from its tip link by
+    the gripper's own prismatic joint: the finger took the frame's name, the other finger's. A finger is named
+    after its fingertip, the last link with geometry on its way."""
+    frame = ('<link name="left_frame"/><joint name="left_frame_joint" type="prismatic"><parent link="right"/>'
+             '<child link="left_frame"/><axis xyz="1 0 0"/><limit lower="0" upper="0.01" effort="1" velocity="1"/>'
+             '</joint>')
+    urdf = tmp_path / "frame.urdf"
+    urdf.write_text(handtext.URDF.replace("</robot>", frame + "</robot>"))
+    hand = HandModel(urdf)
+    assert [(f.name, f.fingertip, f.tip_link) for f in hand.fingers] == [
+        ("left", "left", "left"), ("right", "right", "left_frame")]

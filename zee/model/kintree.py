@@ -13,10 +13,11 @@ Inference (from a start link, the URDF root by default):
   fingers hang from a palm link of their own, one joint from the palm; an Inspire thumb's linkage bars branch
   three joints but 4 cm from it);
 * the **fingers** are the paths from the palm to the leaves below it that pass a moving joint and reach a link
-  with geometry after it; each is named after its tip (leaf) link. A path whose moving joints are a strict
-  beginning of another finger's (a sensor frame on a middle phalanx) is part of that finger, of two paths with
-  the same moving joints the one reaching the deepest geometry is kept, and a one-body branch driven only by
-  actuators that also drive a finger of several bodies is a linkage bar (a Robotiq inner knuckle), not a finger.
+  with geometry after it; each is named after its fingertip, the last link with geometry on it. A path whose
+  moving joints are a strict beginning of another finger's (a sensor frame on a middle phalanx) is part of that
+  finger, of two paths with the same moving joints the one reaching the deepest geometry is kept, and a one-body
+  branch driven only by actuators that also drive a finger of several bodies is a linkage bar (a Robotiq inner
+  knuckle), not a finger.
 """
 
 from __future__ import annotations
@@ -221,6 +222,7 @@ class KinTree:
             else:
                 kept.append((tip, moving, bodies))
         fingers = []
+        tips = [bodies[-1] for _, _, bodies in kept]
         for tip, moving, bodies in kept:
             drivers = {self.driver(j) for j in moving}
             bar = len(bodies) == 1 and next(
@@ -228,7 +230,9 @@ class KinTree:
             if bar:
                 dropped.append((tip, f"a one-body linkage bar driven with the finger ending at '{bar}'"))
             else:
-                fingers.append(ChainSpec(tip, palm, tip))
+                # Named after its fingertip, the last link with geometry: a frame after it may hang from another
+                # joint (the PR2's right finger ends in r_gripper_l_finger_tip_frame).
+                fingers.append(ChainSpec(bodies[-1] if tips.count(bodies[-1]) == 1 else tip, palm, tip))
         if len(fingers) < 2:
             raise NotAHand(f"not a hand: fewer than two fingers branch from '{palm}' "
                            f"({'; '.join(f'{t}: {why}' for t, why in dropped) or 'no candidate'})")
