@@ -415,3 +415,25 @@ def test_an_inferred_finger_is_named_after_its_fingertip(tmp_path: Path) -> None
     hand = HandModel(urdf)
     assert [(f.name, f.fingertip, f.tip_link) for f in hand.fingers] == [
         ("left", "left", "left"), ("right", "right", "left_frame")]
+
+
+def test_a_joint_that_moves_no_geometry_is_held_not_actuated(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The PR2 gripper's motor slider and screw joints and its gap joint move only geometry-less links (a
+    transmission, a frame): as actuated joints they gave a velocity warning nobody could act on, HAL joints that
+    move nothing, and lines in the written SRDF. A joint whose mimic followers move geometry does move it."""
+    extra = ('<link name="motor"/><joint name="motor_joint" type="continuous"><parent link="palm"/>'
+             '<child link="motor"/><axis xyz="0 0 1"/></joint>'
+             '<link name="drive"/><joint name="drive_joint" type="prismatic"><parent link="palm"/>'
+             '<child link="drive"/><axis xyz="1 0 0"/><limit lower="0" upper="0.02" effort="10" velocity="0.05"/>'
+             '</joint>')
+    text = handtext.URDF.replace("</robot>", extra + "</robot>").replace(
+        '<limit lower="0" upper="0.02" effort="10" velocity="0.05"/>\n  </joint>',
+        '<limit lower="0" upper="0.02" effort="10" velocity="0.05"/>\n    <mimic joint="drive_joint"/>\n  </joint>', 1)
+    urdf = tmp_path / "transmission.urdf"
+    urdf.write_text(text)
+    with caplog.at_level("WARNING", logger="zee.model"):
+        hand = HandModel(urdf)
+    assert "1 joints move no collision geometry (a transmission, a frame): not actuated, held open: motor_joint" \
+        in caplog.text
+    assert (hand.joint["motor_joint"].kind, hand.actuated) == ("passive", ["drive_joint"])
+    assert {n: hand.joint_tips[n] for n in hand.actuated} == {"drive_joint": ("left", "right")}

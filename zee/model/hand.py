@@ -341,6 +341,16 @@ class HandModel:
         unset: list[str] = []  # actuated joints without a velocity or effort limit
         locked: list[str] = []  # joints whose limits are equal: nothing to drive
         leaders = {tag.get("joint") for tag in mimic_tags.values()}
+        idle: list[str] = []  # joints that move no collision geometry: transmissions, frames
+        followers: dict[str, list[str]] = {}
+        for follower, tag in mimic_tags.items():
+            followers.setdefault(tag.get("joint", ""), []).append(follower)
+
+        def moves_geometry(joint: str, seen: frozenset[str] = frozenset()) -> bool:
+            child = _link_of(urdf_joints[joint], "child")
+            return any(link in self.tree.geometry for link in self.tree.subtree(child)) or any(
+                moves_geometry(f, seen | {joint}) for f in followers.get(joint, []) if f not in seen)
+
         for name in list(self.model.names)[1:]:
             element = urdf_joints[name]
             jtype = element.get("type", "")
@@ -363,6 +373,9 @@ class HandModel:
             if kind == "actuated" and lower == upper and name not in leaders:
                 kind = "passive"
                 locked.append(name)
+            elif kind == "actuated" and not moves_geometry(name):
+                kind = "passive"
+                idle.append(name)
             open_value = min(max(open_values.get(name, 0.0), lower), upper)
             velocity, effort = (_float(limit, a, doc, default=0.0) if limit is not None else 0.0
                                 for a in ("velocity", "effort"))
@@ -376,6 +389,9 @@ class HandModel:
         if locked:
             log.warning("%s: %d joints have equal lower and upper limits, locked: not actuated, held there: %s",
                         self.urdf_path.name, len(locked), ", ".join(locked))
+        if idle:
+            log.warning("%s: %d joints move no collision geometry (a transmission, a frame): not actuated, held "
+                        "open: %s", self.urdf_path.name, len(idle), ", ".join(idle))
         if unset:  # one warning for the whole hand, not one per joint
             log.warning("%s: %d actuated joints give no velocity or effort limit (0 or missing): %s; using "
                         "%g rad/s (m/s) and %g N·m (N) there", self.urdf_path.name, len(unset),
