@@ -2,7 +2,9 @@
 
 A fresh Pinocchio load of the URDF with its own coal shapes: convex hulls built here for meshes, primitives as
 they are. Depth of a pair = minus coal's signed distance of those shapes; for a pair with a mesh, the exact
-shapes must also collide (so a concave mesh's hull alone does not count). The model supplies only what the
+shapes must also collide (so a concave mesh's hull alone does not count), and a shift of one that separates them
+bounds their penetration depth (the shortest tried: a link wedged in a slot of a palm mesh comes free along one
+contact's normal, and may meet the slot's other side along the mean of all). The model supplies only what the
 description defines: the actuated → full joint map (mimics) and which link pairs are checked (adjacent and
 SRDF-disabled pairs excepted). Pairs already overlapping by more than half the tolerance at the open pose are
 touching by design and not checked (as MoveIt disables pairs in collision at the default pose). A pair whose
