@@ -437,3 +437,38 @@ def test_a_joint_that_moves_no_geometry_is_held_not_actuated(tmp_path: Path, cap
         in caplog.text
     assert (hand.joint["motor_joint"].kind, hand.actuated) == ("passive", ["drive_joint"])
     assert {n: hand.joint_tips[n] for n in hand.actuated} == {"drive_joint": ("left", "right")}
+
+
+def test_joints_the_end_effectors_group_leaves_out_are_held(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Kinova's j2n6s300 MoveIt SRDF: its `gripper` group names the three finger joints and links, not the
+    fingertip joints (the real fingertips follow passively). zee inferred the fingers inside the group and drove
+    the tip joints too (tip_flex to 2.0 rad, in every trig and pinch). A MoveIt hand group says which joints the
+    hand moves: the others are held open."""
+    urdf_text = handtext.LOCKED_URDF.replace('<limit lower="0.2" upper="0.2" effort="0" velocity="0"/>',
+                                             '<limit lower="0" upper="0.5" effort="1" velocity="1"/>')
+    srdf_text = """<?xml version="1.0"?>
+<robot name="tiny">
+  <group name="hand"><link name="palm"/><link name="left"/><link name="right"/><joint name="left_joint"/></group>
+  <end_effector name="tiny_hand" parent_link="palm" group="hand"/>
+</robot>
+"""
+    urdf, srdf = handtext.write_hand(tmp_path, urdf_text, srdf_text)
+    assert HandModel(urdf).actuated == ["left_joint", "left_pad_joint"]  # without the SRDF: both
+    with caplog.at_level("WARNING", logger="zee.model"):
+        hand = HandModel(urdf, srdf)
+    assert "1 joints of the hand are not in the end effector's group 'hand', held open: left_pad_joint" in caplog.text
+    assert (hand.joint["left_pad_joint"].kind, hand.actuated) == ("passive", ["left_joint"])
+
+
+def test_a_one_body_finger_driven_with_another_is_a_finger_unless_it_touches_it(tmp_path: Path) -> None:
+    """The MIA hand's ring and little fingers are one body each, driven by the middle finger's motor (mimics):
+    taken for linkage bars (as a Robotiq inner knuckle is), two of its five fingers were dropped. A one-body
+    branch driven with a finger of several bodies is a bar only when it touches that finger, open and halfway
+    closed; the tiny gripper with a pad on its left jaw became "not a hand"."""
+    urdf_text = handtext.LOCKED_URDF.replace('<limit lower="0.2" upper="0.2" effort="0" velocity="0"/>',
+                                             '<limit lower="0" upper="0.5" effort="1" velocity="1"/>')
+    (tmp_path / "pad.urdf").write_text(urdf_text)
+    hand = HandModel(tmp_path / "pad.urdf")
+    assert ([f.name for f in hand.fingers], hand.choice.dropped) == (["left_pad", "right"], ())
+    # (A bar that touches its finger is still dropped: the Robotiq 2F-140's and 2F-85's inner knuckles, in
+    # test_inference_finds_the_fingertips_the_curated_srdfs_give and the wild hands' tests.)

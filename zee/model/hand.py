@@ -45,7 +45,7 @@ from zee.errors import (
 )
 from zee.model import limits
 from zee.model.expr import ExpressionError, Fn, compile_expression, evaluate
-from zee.model.kintree import ChainSpec, KinTree
+from zee.model.kintree import ChainSpec, KinTree, NotAHand
 from zee.model.packages import PackageIndex
 from zee.model.srdf import HandChoice, Srdf
 from zee.model.srdfwriter import write_srdf
@@ -205,7 +205,7 @@ class HandModel:
             how = f"chosen with --palm {palm}: " if palm is not None else ""
             self.choice = HandChoice(inference.fingers, None, None, inference.palm,
                                      f"no SRDF: {how}palm '{inference.palm}' inferred from the URDF tree",
-                                     inference.dropped)
+                                     inference.dropped, inference.bars)
         self.palm = self.choice.palm or self.tree.common_ancestor([f.base for f in self.choice.fingers])
         self.outside = self._outside_joints()
         self.hand_links = set(self.tree.subtree(self.palm))
@@ -335,6 +335,17 @@ class HandModel:
                 )
         open_values = srdf.group_states.get(open_state, {}) if srdf is not None else {}
         passive = srdf.passive if srdf is not None else set()
+        unlisted: list[str] = []  # hand joints the chosen end effector's group leaves out (a MoveIt hand group)
+        if srdf is not None and self.choice.end_effector is not None and self.choice.palm is not None:
+            group = srdf.end_effector_group(self.choice.end_effector)
+            listed = srdf.group_joints(group, self.tree)
+            below = self.tree.subtree_joints(self.choice.palm)
+            unlisted = [j for j in self.tree.joints if j in below and j in self.tree.moving and j not in listed
+                        and j not in mimic_tags and j not in passive]
+            if unlisted:
+                log.warning("%s: %d joints of the hand are not in the end effector's group '%s', held open: %s",
+                            self.srdf_path.name if self.srdf_path else "", len(unlisted), group, ", ".join(unlisted))
+            passive = passive | set(unlisted)
         outside = set(self.outside)
         joints: list[Joint] = []
         raw: dict[str, Joint] = {}
@@ -507,15 +518,33 @@ class HandModel:
         def drivers(f: Finger) -> set[str]:
             return {self.tree.driver(j) for j in f.chain}
 
-        candidates = [(a, b) for a, b in self._touching_tips(placed) if drivers(a) == drivers(b)]
+        def halfway(joints: set[str]) -> np.ndarray:
+            moved = [self.index(d) for d in joints if d in self._actuated_index]
+            q = self.open_q.copy()
+            q[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
+            return q
+
         bars: dict[str, str] = {}
+        # One-body fingers driven with a finger of several bodies (kintree): a bar when it touches that finger,
+        # open and halfway closed (a Robotiq inner knuckle, pinned to its inner finger); else a finger of its own
+        # (the MIA hand's ring and little fingers, driven with the middle finger's motor).
+        finger_named = {f.name: f for f in self.fingers}
+        for name, other in self.choice.bars:
+            bar, finger = finger_named[name], finger_named[other]
+            if name in bars:
+                continue
+            links = self._chain_geometries(finger)
+            touching = True
+            for q in (self.open_q, halfway(drivers(bar))):
+                self._place(placed, q)
+                touching = touching and bool(bar.geometries) and self._gap(bar.geometries, links, placed) <= TOUCHING
+            if touching:
+                bars[name] = f"a one-body linkage bar driven with the finger ending at '{finger.tip_link}'"
+        candidates = [(a, b) for a, b in self._touching_tips(placed) if drivers(a) == drivers(b)]
         for a, b in candidates:
             if a.name in bars or b.name in bars:
                 continue
-            moved = [self.index(d) for d in drivers(a) if d in self._actuated_index]
-            halfway = self.open_q.copy()
-            halfway[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
-            self._place(placed, halfway)
+            self._place(placed, halfway(drivers(a)))
             if self._tip_gap(a, b, placed) <= TOUCHING:
                 bar, finger = (a, b) if len(a.chain) < len(b.chain) else (b, a)
                 bars[bar.name] = (f"a bar of the linkage ending at '{finger.tip_link}' (touching it open and "
@@ -524,6 +553,15 @@ class HandModel:
             self.fingers = [f for f in self.fingers if f.name not in bars]
             self.choice = replace(self.choice, fingers=tuple(c for c in self.choice.fingers if c.name not in bars),
                                   dropped=(*self.choice.dropped, *bars.items()))
+        if len(self.fingers) < 2:
+            raise NotAHand(f"not a hand: fewer than two fingers branch from '{self.choice.palm}' ("
+                           f"{'; '.join(f'{t}: {why}' for t, why in self.choice.dropped)})", self.urdf_path)
+
+    def _chain_geometries(self, finger: Finger) -> tuple[int, ...]:
+        """Collision geometries of every link of a finger, from below the palm to its tip link."""
+        links = self.tree.ancestors(finger.tip_link)
+        links = links[:links.index(finger.base_link)] if finger.base_link in links else links
+        return tuple(i for link in links for i in self._link_geometries(link))
 
     def _open_tips_apart(self, given: set[str], placed: pin.GeometryData) -> dict[str, str]:
         """Zero clamped is no open pose where fingertips touch there (a Franka hand's fingers at 0 m, with no
@@ -558,6 +596,10 @@ class HandModel:
 
     def _tip_gap(self, a: Finger, b: Finger, placed: pin.GeometryData) -> float:
         """Distance between the tips of two fingers as `placed` poses them (≤ 0: touching or overlapping)."""
+        return self._gap(a.geometries, b.geometries, placed)
+
+    def _gap(self, first: tuple[int, ...], second: tuple[int, ...], placed: pin.GeometryData) -> float:
+        """Smallest distance between two sets of geometries as `placed` poses them (≤ 0: touching)."""
         objects, request = self.geom.geometryObjects, coal.DistanceRequest()
 
         def gap(i: int, j: int) -> float:
@@ -567,7 +609,7 @@ class HandModel:
                           request, result)
             return float(result.min_distance)
 
-        return min(gap(i, j) for i in a.geometries for j in b.geometries)
+        return min((gap(i, j) for i in first for j in second), default=math.inf)
 
     def _set_open(self, values: dict[str, float]) -> None:
         """New open values for actuated joints; their mimic followers follow."""

@@ -16,8 +16,8 @@ Inference (from a start link, the URDF root by default):
   with geometry after it; each is named after its fingertip, the last link with geometry on it. A path whose
   moving joints are a strict beginning of another finger's (a sensor frame on a middle phalanx) is part of that
   finger, of two paths with the same moving joints the one reaching the deepest geometry is kept, and a one-body
-  branch driven only by actuators that also drive a finger of several bodies is a linkage bar (a Robotiq inner
-  knuckle), not a finger.
+  branch driven only by actuators that also drive a finger of several bodies may be a linkage bar (a Robotiq inner
+  knuckle): the hand model drops it when it touches that finger (`Inference.bars`).
 """
 
 from __future__ import annotations
@@ -62,6 +62,9 @@ class Inference:
     palm: str
     fingers: tuple[ChainSpec, ...]
     dropped: tuple[tuple[str, str], ...] = ()  # (tip link, why it is not a finger)
+    # (one-body finger, a finger of several bodies driving it), by name: a linkage bar (a Robotiq inner knuckle)
+    # when it touches such a finger, which the hand model tells from their geometry.
+    bars: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass
@@ -221,22 +224,18 @@ class KinTree:
                 dropped.append((tip, f"a frame beside the tip '{candidates[best][0]}' after the same joints"))
             else:
                 kept.append((tip, moving, bodies))
-        fingers = []
         tips = [bodies[-1] for _, _, bodies in kept]
-        for tip, moving, bodies in kept:
-            drivers = {self.driver(j) for j in moving}
-            bar = len(bodies) == 1 and next(
-                (t for t, m, b in kept if len(b) > 1 and drivers <= {self.driver(j) for j in m}), None)
-            if bar:
-                dropped.append((tip, f"a one-body linkage bar driven with the finger ending at '{bar}'"))
-            else:
-                # Named after its fingertip, the last link with geometry: a frame after it may hang from another
-                # joint (the PR2's right finger ends in r_gripper_l_finger_tip_frame).
-                fingers.append(ChainSpec(bodies[-1] if tips.count(bodies[-1]) == 1 else tip, palm, tip))
+        # Named after its fingertip, the last link with geometry: a frame after it may hang from another joint
+        # (the PR2's right finger ends in r_gripper_l_finger_tip_frame).
+        names = [bodies[-1] if tips.count(bodies[-1]) == 1 else tip for tip, _, bodies in kept]
+        fingers = [ChainSpec(name, palm, tip) for name, (tip, _, _) in zip(names, kept, strict=True)]
+        bars = [(name, other) for name, (_, moving, bodies) in zip(names, kept, strict=True) if len(bodies) == 1
+                for other, (_, m, b) in zip(names, kept, strict=True)
+                if len(b) > 1 and {self.driver(j) for j in moving} <= {self.driver(j) for j in m}]
         if len(fingers) < 2:
             raise NotAHand(f"not a hand: fewer than two fingers branch from '{palm}' "
                            f"({'; '.join(f'{t}: {why}' for t, why in dropped) or 'no candidate'})")
-        return Inference(palm, tuple(fingers), tuple(dropped))
+        return Inference(palm, tuple(fingers), tuple(dropped), tuple(bars))
 
 
 def _length(xyz: str) -> float:

@@ -50,6 +50,7 @@ class HandChoice:
     palm: str | None  # the inferred palm, when the fingers were inferred
     reason: str
     dropped: tuple[tuple[str, str], ...] = ()  # inferred: (tip link, why it is not a finger)
+    bars: tuple[tuple[str, str], ...] = ()  # inferred: linkage bar candidates (`kintree.Inference.bars`)
 
 
 def _float(element: ET.Element, attr: str, doc: XmlDocument) -> float:
@@ -144,6 +145,23 @@ class Srdf:
             links += [chain.get("base_link", ""), chain.get("tip_link", "")]
         return links
 
+    def group_joints(self, name: str, tree: KinTree) -> set[str]:
+        """The joints a group moves, as MoveIt takes them: those it names, its links' parent joints, its chains'
+        joints, and its subgroups'."""
+        group = self.groups[name]
+        joints = {el.get("name", "") for el in group.findall("joint")}
+        joints |= {tree.parent[link][0] for el in group.findall("link") if (link := el.get("name", "")) in tree.parent}
+        for chain in group.findall("chain"):
+            above = set(tree.ancestors(chain.get("base_link", "")))
+            joints |= {tree.parent[link][0] for link in tree.ancestors(chain.get("tip_link", ""))
+                       if link not in above and link in tree.parent}
+        for sub in group.findall("group"):
+            joints |= self.group_joints(sub.get("name", ""), tree)
+        return joints
+
+    def end_effector_group(self, name: str) -> str:
+        return next(ee.get("group", "") for ee in self.end_effectors if ee.get("name") == name)
+
     def group_chain(self, name: str, depth: Callable[[str], int]) -> tuple[str, str]:
         """(base link, tip link) of a finger group: its chain, or the extremes of its link/joint list."""
         group = self.groups[name]
@@ -193,14 +211,14 @@ class Srdf:
             names = ", ".join(repr(c.name) for c in carriers)
             return HandChoice(inference.fingers, None, start, inference.palm,
                               f"no <end_effector>; the chain groups {names} carry the hand (an arm or a wrist): "
-                              f"fingers inferred below '{start}'", inference.dropped)
+                              f"fingers inferred below '{start}'", inference.dropped, inference.bars)
         inference = tree.infer()
         # An SRDF of no group at all is most often a xacro file of macros that nothing calls (franka_description's
         # franka_hand.srdf.xacro): say so, as its open state and disabled pairs are then missing too.
         what = ("no group at all (a file of xacro macros that nothing calls?)" if not self.groups
                 else "no <end_effector> and no chain group")
         return HandChoice(inference.fingers, None, None, inference.palm,
-                          f"{what}: fingers inferred from the URDF", inference.dropped)
+                          f"{what}: fingers inferred from the URDF", inference.dropped, inference.bars)
 
     def choose(self, tree: KinTree, wanted: str | None = None) -> HandChoice:
         """The hand's fingers from this SRDF (see the module docstring)."""
@@ -217,13 +235,14 @@ class Srdf:
             fingers: tuple[ChainSpec, ...] = ()
             palm: str | None = None
             dropped: tuple[tuple[str, str], ...] = ()
+            bars: tuple[tuple[str, str], ...] = ()
             if subgroups:
                 fingers = tuple(self._chain_spec(s, tree) for s in subgroups)
                 how = f"its group '{group}' has {len(fingers)} finger subgroups"
             else:
                 try:
                     inference = tree.infer(tree.common_ancestor(self.group_links(group) or [tree.root]))
-                    fingers, palm, dropped = inference.fingers, inference.palm, inference.dropped
+                    fingers, palm, dropped, bars = inference.fingers, inference.palm, inference.dropped, inference.bars
                     how = f"{len(fingers)} fingers inferred inside its group '{group}' (palm '{palm}')"
                 except NotAHand as exc:
                     how = f"its group '{group}' has no finger subgroups, and {exc.problem}"
@@ -233,7 +252,7 @@ class Srdf:
                 examined.append(f"'{name}': a per-finger end effector (finger '{parent}')")
                 continue
             examined.append(f"'{name}': {how}")
-            whole.append((ee, HandChoice(fingers, name, ee.get("parent_link"), palm, how, dropped)))
+            whole.append((ee, HandChoice(fingers, name, ee.get("parent_link"), palm, how, dropped, bars)))
         candidates = [(ee.get("name", ""), choice) for ee, choice in whole]
         if single:
             names = [ee.get("name", "") for ee, _ in single]
