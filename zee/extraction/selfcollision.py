@@ -267,7 +267,7 @@ class SelfCollision:
             if len(self._verdicts) >= VERDICT_POSES:
                 self._verdicts.clear()
             known = self._verdicts[key] = {}
-        if known.keys() >= set(pairs):
+        if known and known.keys() >= set(pairs):
             return next(((p, d) for p in pairs if (d := known[p]) is not None), None)
         self.posed.set_configuration(q_act)
         return self.deepest(pairs, known)
