@@ -194,3 +194,28 @@ def test_mimic_followers_stay_inside_their_own_limits(name: str) -> None:
     for q in (hand.lower, hand.upper, hand.open_q, hand.closed_q):
         for joint, value in zip(hand.joints, hand.full_positions(q), strict=True):
             assert joint.lower - 1e-12 <= value <= joint.upper + 1e-12, f"{name} {joint.name} {value}"
+
+
+SYMMETRIC_JAWS = """<?xml version="1.0"?>
+<robot name="jaws">
+  <link name="palm"><collision><geometry><box size="0.06 0.02 0.01"/></geometry></collision></link>
+""" + "".join(f"""  <link name="{side}"><collision><origin xyz="0 0 0.025"/>
+    <geometry><box size="0.005 0.01 0.04"/></geometry></collision></link>
+  <joint name="{side}_joint" type="revolute">
+    <parent link="palm"/><child link="{side}"/><origin xyz="{x} 0 0.005"/><axis xyz="0 1 0"/>
+    <limit lower="-0.6" upper="0.6" effort="1" velocity="1"/>
+  </joint>
+""" for side, x in (("left", -0.025), ("right", 0.025))) + "</robot>\n"
+
+
+def test_a_joint_with_limits_symmetric_about_open_closes_towards_the_other_tips(tmp_path: Path) -> None:
+    """The MIA hand's index flexes over ±1.4 rad from 0: the closed bound (the limit farther from open) is a tie,
+    which went to the lower limit and bent the index backwards. Under the kinematic rules the tie goes to the
+    limit that brings the fingertip nearer the other fingertips: here each jaw towards the other."""
+    (tmp_path / "jaws.urdf").write_text(SYMMETRIC_JAWS)
+    hand = HandModel(tmp_path / "jaws.urdf")
+    trig = {a.elements[0]: a.targets for a in extract(hand).catalog.actions if a.name == "trig"}
+    assert trig == {"left": {"left_joint": 0.6}, "right": {"right_joint": -0.6}}
+    reference = {a.elements[0]: a.targets for a in extract(hand, reference_rules=True).catalog.actions
+                 if a.name == "trig"}
+    assert reference == {"left": {"left_joint": -0.6}, "right": {"right_joint": -0.6}}  # ties to the lower limit
