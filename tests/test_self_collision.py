@@ -210,12 +210,11 @@ SYMMETRIC_JAWS = """<?xml version="1.0"?>
 
 def test_a_joint_with_limits_symmetric_about_open_closes_towards_the_other_tips(tmp_path: Path) -> None:
     """The MIA hand's index flexes over ±1.4 rad from 0: the closed bound (the limit farther from open) is a tie,
-    which went to the lower limit and bent the index backwards. Under the kinematic rules the tie goes to the
-    limit that brings the fingertip nearer the other fingertips: here each jaw towards the other."""
+    which went to the lower limit and bent the index backwards. A flexion joint's tie goes to the limit that brings
+    the fingertip nearer the other fingertips: here each jaw towards the other."""
     (tmp_path / "jaws.urdf").write_text(SYMMETRIC_JAWS)
     hand = HandModel(tmp_path / "jaws.urdf")
     trig = {a.elements[0]: a.targets for a in extract(hand).catalog.actions if a.name == "trig"}
     assert trig == {"left": {"left_joint": 0.6}, "right": {"right_joint": -0.6}}
-    reference = {a.elements[0]: a.targets for a in extract(hand, reference_rules=True).catalog.actions
-                 if a.name == "trig"}
-    assert reference == {"left": {"left_joint": -0.6}, "right": {"right_joint": -0.6}}  # ties to the lower limit
+    # The model's closed bound says the same, so the commander's closing direction (stall semantics) agrees.
+    assert (hand.joint["left_joint"].closed, hand.joint["right_joint"].closed) == (0.6, -0.6)

@@ -19,7 +19,7 @@ gives the same PNG bytes.
 
 The viewpoint comes from the hand itself, at its open pose. Each finger votes with the direction its tip starts
 to move when every joint takes a small step towards closed, less the part along the finger's flexion axis (the
-axis of its revolute joint nearest the tip, as `zee.extraction.roles` defines it), which is what a spread joint
+axis of its revolute joint nearest the tip, as `zee.model.roles` defines it), which is what a spread joint
 adds. When the tips start towards each other (pairs of tips closing along the lines between them, on average at
 least 0.4 as head-on as jaws) it is a gripper: the camera looks across its closing direction, so the jaws move in
 the picture's plane, and up is from the palm towards the middle of the tips. Otherwise it is a hand whose tips
@@ -426,12 +426,12 @@ class FingerFrame:
     """Where a finger starts on the palm and the axis it flexes about, at the open pose (root frame)."""
 
     base: np.ndarray  # origin of the finger's first joint
-    flexion: np.ndarray | None  # axis of its revolute joint nearest the tip (`zee.extraction.roles`' rule)
+    flexion: np.ndarray | None  # axis of its revolute joint nearest the tip (`zee.model.roles`' rule)
 
 
 def finger_frames(hand: HandModel) -> dict[str, FingerFrame]:
     """Every finger's base and flexion axis at the open pose; fingers of prismatic joints only flex along no axis."""
-    from zee.extraction.roles import OpenAxes
+    from zee.model.roles import OpenAxes
 
     axes = OpenAxes(hand)
     frames: dict[str, FingerFrame] = {}

@@ -9,13 +9,11 @@ the reference framework's literal rules (every own joint, chain order, tips only
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import combinations
 
 import numpy as np
-import pinocchio as pin
 
 from schemas import (
     ActionCatalog,
@@ -35,9 +33,9 @@ from schemas import (
 from zee.errors import HandDescriptionError
 from zee.extraction.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
 from zee.extraction.pinch import PinchSearch
-from zee.extraction.roles import FLEXION, JointRole, joint_roles
 from zee.extraction.selfcollision import SelfCollision
-from zee.model.hand import Finger, HandModel
+from zee.model.hand import HandModel
+from zee.model.roles import FLEXION, JointRole, joint_roles
 
 Progress = Callable[[str, int, int], None]
 KINEMATIC, REFERENCE = "kinematic", "reference"
@@ -161,8 +159,7 @@ def _finger_primitives(
                 rejected += [Rejection(kind, elements, reason) for kind in ("trig", "tip_flex", "fing_flex")]
                 continue
             own = flexion
-        closing = {a: hand.joint[a].closed if roles is None else _closing_bound(hand, finger, a) for a in own}
-        actions.append(Trig("trig", elements, closing))
+        actions.append(Trig("trig", elements, {a: hand.joint[a].closed for a in own}))
         if len(own) < 2:
             which = "flexion joint" if roles is not None else "actuated joint"
             reason = f"only one {which} ({own[0]}) moves only this finger"
@@ -170,39 +167,9 @@ def _finger_primitives(
             continue
         by_depth = sorted(own, key=lambda a: (hand.chain_depth(a, finger.name), a))
         tip, palm = by_depth[-1], by_depth[0]
-        flexes.append(TipFlex("tip_flex", elements, {tip: closing[tip]}))
-        flexes.append(FingFlex("fing_flex", elements, {palm: closing[palm]}))
+        flexes.append(TipFlex("tip_flex", elements, {tip: hand.joint[tip].closed}))
+        flexes.append(FingFlex("fing_flex", elements, {palm: hand.joint[palm].closed}))
     return actions + sorted(flexes, key=lambda a: (a.name, a.elements))
-
-
-def _closing_bound(hand: HandModel, finger: Finger, joint: str) -> float:
-    """Where a finger's flexion joint closes it: its closed bound (the limit farther from open), unless its limits
-    lie symmetric about open (the MIA hand's index, ±1.4 rad), where that says nothing and ties went to the lower
-    limit, bending the index backwards. Then: the limit that brings the fingertip nearer the other fingertips at
-    the open pose, as closing a hand does."""
-    j = hand.joint[joint]
-    others = [f for f in hand.fingers if f.name != finger.name and f.geometries]
-    if not math.isclose(j.upper - j.open, j.open - j.lower, abs_tol=1e-12) or not finger.geometries or not others:
-        return j.closed
-    data, placed = hand.model.createData(), pin.GeometryData(hand.geom)
-
-    def centres(q_act: np.ndarray, geometries: list[int]) -> np.ndarray:
-        q = hand.pin_configuration(hand.full_positions(q_act))
-        pin.updateGeometryPlacements(hand.model, data, hand.geom, placed, q)
-        shapes = [hand.geom.geometryObjects[i].geometry for i in geometries]
-        for shape in shapes:
-            shape.computeLocalAABB()
-        return np.array([placed.oMg[i].act(np.asarray(shape.aabb_center)) for i, shape in zip(geometries, shapes,
-                                                                                                strict=True)])
-
-    target = centres(hand.open_q, [i for f in others for i in f.geometries]).mean(axis=0)
-
-    def gap(value: float) -> float:
-        q = hand.open_q.copy()
-        q[hand.index(joint)] = value
-        return float(np.linalg.norm(centres(q, list(finger.geometries)).mean(axis=0) - target))
-
-    return j.upper if gap(j.upper) < gap(j.lower) else j.lower
 
 
 def _single_joint_multiple_tips(hand: HandModel) -> list[AnyAction]:

@@ -118,10 +118,13 @@ class Joint:
     child_link: str
     open: float = 0.0
     coupling: Coupling | None = None
+    tie_upper: bool = False  # limits symmetric about open: the hand's geometry says it closes upwards
 
     @property
     def closed(self) -> float:
-        """The limit farther from the open value (ties go to the lower limit)."""
+        """The limit farther from the open value (ties go to the lower limit, unless `tie_upper`)."""
+        if self.upper - self.open == self.open - self.lower:
+            return self.upper if self.tie_upper else self.lower
         return self.upper if self.upper - self.open > self.open - self.lower else self.lower
 
 
@@ -232,6 +235,7 @@ class HandModel:
         self.joint_tips = self._build_joint_tips()
         given = set(srdf_model.group_states.get(open_state, {})) if srdf_model is not None else set()
         self.opened_apart = self._open_tips_apart(given, placed)
+        self._break_closing_ties(placed)
         self.collision_pairs = self._collision_pairs(srdf_model)
         if srdf_text is None:
             srdf_text = write_srdf(self)
@@ -610,6 +614,45 @@ class HandModel:
             return float(result.min_distance)
 
         return min((gap(i, j) for i in first for j in second), default=math.inf)
+
+    def _break_closing_ties(self, placed: pin.GeometryData) -> None:
+        """A flexion joint moving one finger (zee.model.roles), with limits symmetric about open (the MIA hand's
+        index, ±1.4 rad): the farther limit says nothing, and the lower one bent that index backwards. It closes
+        towards the limit that brings the fingertip nearer the other fingertips at the open pose, as closing a
+        hand does."""
+        shapes = self.geom.geometryObjects
+        for shape in shapes:
+            shape.geometry.computeLocalAABB()
+
+        def centre(q_act: np.ndarray, geometries: list[int]) -> np.ndarray:
+            self._place(placed, q_act)
+            return np.mean([placed.oMg[i].act(np.asarray(shapes[i].geometry.aabb_center)) for i in geometries], axis=0)
+
+        from zee.model.roles import FLEXION, joint_roles  # roles read a built model: imported here
+
+        tied = [n for n in self.actuated if self.joint[n].upper - self.joint[n].open == self.joint[n].open
+                - self.joint[n].lower and len(self.joint_tips[n]) == 1]
+        roles = joint_roles(self) if tied else {}
+        ties: dict[str, bool] = {}
+        for name in tied:
+            j, tips = self.joint[name], self.joint_tips[name]
+            if getattr(roles.get(name), "role", None) != FLEXION or not self.finger[tips[0]].geometries:
+                continue  # a spread joint's tie is no closing direction: it stays at the lower limit
+            finger = self.finger[tips[0]]
+            others = [i for f in self.fingers if f.name != finger.name for i in f.geometries]
+            if not others:
+                continue
+            target = centre(self.open_q, others)
+            gaps = []
+            for value in (j.lower, j.upper):
+                q = self.open_q.copy()
+                q[self.index(name)] = value
+                gaps.append(float(np.linalg.norm(centre(q, list(finger.geometries)) - target)))
+            ties[name] = gaps[1] < gaps[0]
+        if any(ties.values()):
+            self.joints = [replace(j, tie_upper=True) if ties.get(j.name) else j for j in self.joints]
+            self.joint = {j.name: j for j in self.joints}
+            self.closed_q = np.array([self.joint[n].closed for n in self.actuated])
 
     def _set_open(self, values: dict[str, float]) -> None:
         """New open values for actuated joints; their mimic followers follow."""
