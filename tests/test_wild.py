@@ -458,6 +458,11 @@ def test_joints_the_end_effectors_group_leaves_out_are_held(tmp_path: Path, capl
         hand = HandModel(urdf, srdf)
     assert "1 joints of the hand are not in the end effector's group 'hand', held open: left_pad_joint" in caplog.text
     assert (hand.joint["left_pad_joint"].kind, hand.actuated) == ("passive", ["left_joint"])
+    # An end effector whose group names none of the hand's moving joints (ROBOTIS's open_manipulator_x.srdf gives
+    # its end effector the arm's group) says nothing about them: before, every hand joint was held.
+    _, arm_srdf = handtext.write_hand(tmp_path, urdf_text, srdf_text.replace(
+        '<link name="left"/><link name="right"/><joint name="left_joint"/>', ""))
+    assert HandModel(urdf, arm_srdf).actuated == ["left_joint", "left_pad_joint"]
 
 
 def test_a_one_body_finger_driven_with_another_is_a_finger_unless_it_touches_it(tmp_path: Path) -> None:

@@ -217,8 +217,11 @@ class HandModel:
         self.joint = {j.name: j for j in self.joints}
         self.actuated = [j.name for j in self.joints if j.kind == "actuated"]
         if not self.actuated:
-            raise NoActuatedJoint("the hand has no actuated joint (all fixed, mimic, passive or outside the hand)",
-                                  self.urdf_path)
+            held = [j.name for j in self.joints if j.kind == "passive"]
+            why = (f"; held: {', '.join(held)} (an SRDF passive_joint, equal limits, no geometry moved or left out of "
+                   "the end effector's group: the warnings say which)") if held else ""
+            raise NoActuatedJoint("the hand has no actuated joint (all fixed, mimic, passive or outside the hand"
+                                  f"{why})", self.srdf_path or self.urdf_path)
         self._index = {j.name: i for i, j in enumerate(self.joints)}
         self._actuated_index = {n: i for i, n in enumerate(self.actuated)}
         self.lower = np.array([self.joint[n].lower for n in self.actuated])
@@ -344,8 +347,10 @@ class HandModel:
             group = srdf.end_effector_group(self.choice.end_effector)
             listed = srdf.group_joints(group, self.tree)
             below = self.tree.subtree_joints(self.choice.palm)
+            # Only a group that names joints of the hand says which it moves: an end effector whose group is the
+            # arm (ROBOTIS's open_manipulator_x.srdf) names none of them.
             unlisted = [j for j in self.tree.joints if j in below and j in self.tree.moving and j not in listed
-                        and j not in mimic_tags and j not in passive]
+                        and j not in mimic_tags and j not in passive] if listed & below & self.tree.moving else []
             if unlisted:
                 log.warning("%s: %d joints of the hand are not in the end effector's group '%s', held open: %s",
                             self.srdf_path.name if self.srdf_path else "", len(unlisted), group, ", ".join(unlisted))
