@@ -10,7 +10,7 @@ import pytest
 from conftest import tiered
 from wildhands import wild_extraction, wild_files, wild_model, wild_path
 
-from schemas import PinchTight, SingleJointMultipleTips, Trig
+from schemas import PinchLoose, PinchTight, SingleJointMultipleTips, Trig
 from zee import cli
 from zee.errors import HandDescriptionError
 from zee.extraction.extract import extract
@@ -477,3 +477,22 @@ def test_a_one_body_finger_driven_with_another_is_a_finger_unless_it_touches_it(
     assert ([f.name for f in hand.fingers], hand.choice.dropped) == (["left_pad", "right"], ())
     # (A bar that touches its finger is still dropped: the Robotiq 2F-140's and 2F-85's inner knuckles, in
     # test_inference_finds_the_fingertips_the_curated_srdfs_give and the wild hands' tests.)
+
+
+def test_a_gripper_whose_zero_shuts_its_jaws_opens_at_its_other_limit(tmp_path: Path) -> None:
+    """Interbotix's jaws are shut at their lower limit and Baxter's at 0, with no SRDF open state: zero clamped
+    was taken as open, so their single_joint_multiple_tips "closed" the gripper by opening it. A prismatic joint
+    moving several tips opens where they are farthest apart."""
+    shut = (handtext.URDF.replace('<origin xyz="-0.02 0 0.005"/><axis xyz="1 0 0"/>',
+                                  '<origin xyz="-0.0035 0 0.005"/><axis xyz="-1 0 0"/>')
+            .replace('<origin xyz="0.02 0 0.005"/><axis xyz="1 0 0"/>',
+                     '<origin xyz="0.0035 0 0.005"/><axis xyz="-1 0 0"/>'))  # 2 mm apart at 0
+    (tmp_path / "shut.urdf").write_text(shut)
+    hand = HandModel(tmp_path / "shut.urdf")
+    assert (hand.open_q.tolist(), hand.closed_q.tolist()) == ([0.02], [0.0])
+    assert "left_joint" in hand.opened_apart
+    catalog = extract(hand).catalog
+    (grip,) = [a for a in catalog.actions if a.name.startswith("single_joint_multiple_tips")]
+    assert grip.targets == {"left_joint": 0.0}
+    (pinch,) = [a for a in catalog.actions if isinstance(a, PinchLoose)]  # closest at 0, the jaws 2 mm apart
+    assert pinch.targets == {"left_joint": pytest.approx(0.0, abs=1e-4)}

@@ -238,6 +238,7 @@ class HandModel:
         self.joint_tips = self._build_joint_tips()
         given = set(srdf_model.group_states.get(open_state, {})) if srdf_model is not None else set()
         self.opened_apart = self._open_tips_apart(given, placed)
+        self.opened_apart |= self._open_jaws(given - set(self.opened_apart), placed)
         self._break_closing_ties(placed)
         self.collision_pairs = self._collision_pairs(srdf_model)
         if srdf_text is None:
@@ -590,6 +591,32 @@ class HandModel:
         moved = {n: f"opens at {self.joint[n].open:g} (its other limit): at {before[n]:g} the tips {pairs} touch, "
                     "and no SRDF open state says otherwise" for n in joints}
         log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {why}" for n, why in moved.items()))
+        return moved
+
+    def _open_jaws(self, given: set[str], placed: pin.GeometryData) -> dict[str, str]:
+        """A prismatic joint moving several tips is a gripper's jaws: without an SRDF open value it opens where
+        they are farthest apart (so it closes where they are nearest). Zero clamped is often not that: Interbotix's
+        jaws are shut at their lower limit, Baxter's at 0, and OpenManipulator-X's 0 lies between its limits with
+        the jaws closing below it; taken as open, "closing" opened them. Returns why, per joint moved."""
+        moved: dict[str, str] = {}
+        for name in self.actuated:
+            j, tips = self.joint[name], [self.finger[t] for t in self.joint_tips[name]]
+            if j.type != "prismatic" or name in given or len(tips) < 2 or not all(f.geometries for f in tips):
+                continue
+            spread = []
+            for value in (j.lower, j.upper):
+                q = self.open_q.copy()
+                q[self.index(name)] = value
+                self._place(placed, q)
+                spread.append(sum(self._tip_gap(a, b, placed) for k, a in enumerate(tips) for b in tips[k + 1:]))
+            widest = j.upper if spread[1] > spread[0] else j.lower
+            if spread[0] != spread[1] and j.open != widest:
+                moved[name] = (f"opens at {widest:g}, where its jaws are farthest apart (zero clamped, {j.open:g}, "
+                               f"is not), and closes at {j.upper if widest == j.lower else j.lower:g}; no SRDF open "
+                               "state says otherwise")
+                self._set_open({name: widest})
+        if moved:
+            log.warning("%s: %s", self.urdf_path.name, "; ".join(f"{n} {why}" for n, why in moved.items()))
         return moved
 
     def _touching_tips(self, placed: pin.GeometryData) -> list[tuple[Finger, Finger]]:
