@@ -160,3 +160,15 @@ def test_the_open_state_is_the_srdfs_and_an_unknown_one_is_refused(tmp_path: Pat
                                      "(it has: Close, Open)")
     with pytest.raises(errors.HandDescriptionError, match="there is no SRDF to take it from"):
         HandModel(paths[0], None, open_state="Close")
+
+
+def test_a_xacro_file_of_macros_only_says_so(tmp_path: Path) -> None:
+    """Schunk's sdh.urdf.xacro only defines the SDH's macro (a robot's file calls it): Pinocchio said "No name
+    given for the robot" (EZGripper's articulated files: "No link elements found"), which says nothing of that."""
+    (tmp_path / "gripper.urdf.xacro").write_text(
+        '<?xml version="1.0"?>\n<robot xmlns:xacro="http://www.ros.org/wiki/xacro">\n'
+        '  <xacro:macro name="gripper" params="prefix"><link name="${prefix}palm"/></xacro:macro>\n</robot>\n')
+    with pytest.raises(errors.HandDescriptionError) as info:
+        HandModel(tmp_path / "gripper.urdf.xacro")
+    assert info.value.problem == ("no <link> in it (a file of xacro macros that nothing calls? Give the file that "
+                                  "calls them)")

@@ -161,6 +161,10 @@ class HandModel:
         udoc = _parsed(urdf_text, self.urdf_path)
         limits.check_counts(udoc)  # before Pinocchio, whose memory grows with the cube of the joint count
         check_single_parents(udoc)
+        if udoc.root.find("link") is None:  # Pinocchio would say "No name given for the robot" or "No link elements"
+            what = "a file of xacro macros that nothing calls? Give the file that calls them" if \
+                self.urdf_path.name.endswith(".xacro") else "give a robot description"
+            raise HandDescriptionError(f"no <link> in it ({what})", self.urdf_path)
         self.name = udoc.root.get("name", self.urdf_path.stem)
 
         urdf_joints = _urdf_joints(udoc)
