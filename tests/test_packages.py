@@ -10,7 +10,7 @@ from handtext import SRDF, URDF, box_stl, write_hand
 from zee.errors import MissingMesh
 from zee.model import packages as packages_module
 from zee.model.hand import HandModel
-from zee.model.packages import PackageIndex
+from zee.model.packages import PackageIndex, UnresolvedPackage
 
 
 def package(directory: Path, name: str) -> Path:
@@ -69,3 +69,27 @@ def test_a_mesh_missing_from_the_package_is_looked_for_in_the_folder_of_its_name
         HandModel(*write_hand(robots, urdf.replace("tip.stl", "gone.stl"), SRDF))
     assert missing.value.problem == (f"mesh file 'package://tiny/meshes/gone.stl' not found (package 'tiny' is "
                                      f"{manual}; give the right one with --package-path DIR)")
+
+
+def test_a_package_without_package_xml_is_named_on_the_command_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """agilexrobotics/agx_arm_urdf has no package.xml, and its URDFs call it `agx_arm_description`: the message
+    said to give its folder with --package-path DIR, which could not work. `--package-path NAME=DIR` names it."""
+    for variable in ("ROS_PACKAGE_PATH", "AMENT_PREFIX_PATH"):
+        monkeypatch.delenv(variable, raising=False)
+    checkout = tmp_path / "checkouts" / "arm_urdf"
+    (checkout / "meshes").mkdir(parents=True)
+    (checkout / "meshes" / "tip.stl").write_text(box_stl((0.005, 0.01, 0.04)))
+    robots = tmp_path / "elsewhere"
+    robots.mkdir()
+    mesh = '<mesh filename="package://arm_description/meshes/tip.stl"/>'
+    urdf = URDF.replace('<box size="0.005 0.01 0.04"/>', mesh, 1)
+    paths = write_hand(robots, urdf, SRDF)
+    with pytest.raises(UnresolvedPackage) as missing:
+        HandModel(*paths)
+    assert "give it with --package-path DIR (a folder with its package.xml below) or --package-path " \
+        "arm_description=DIR (its folder)" in missing.value.problem
+    hand = HandModel(*paths, packages=PackageIndex.from_env([f"arm_description={checkout}"]))
+    assert [g.meshPath for g in hand.geom.geometryObjects if g.meshPath.endswith(".stl")] == [
+        str(checkout / "meshes" / "tip.stl")]

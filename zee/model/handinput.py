@@ -29,8 +29,9 @@ class HandOptions:
     def add_arguments(parser: argparse.ArgumentParser) -> None:
         group = parser.add_argument_group("hand description")
         group.add_argument("--package-path", action="append", default=[], metavar="DIR",
-                           help="look for ROS packages (package.xml) below DIR, for package:// and $(find); "
-                           "repeatable; searched before ROS_PACKAGE_PATH, AMENT_PREFIX_PATH and the files' folders")
+                           help="look for ROS packages (package.xml) below DIR, for package:// and $(find), or "
+                           "NAME=DIR: package NAME is DIR; repeatable; searched before ROS_PACKAGE_PATH, "
+                           "AMENT_PREFIX_PATH and the files' folders")
         group.add_argument("--xacro-arg", action="append", default=[], metavar="NAME:=VALUE",
                            help="an argument for the .xacro files (repeatable); others take the files' defaults")
         group.add_argument("--end-effector", metavar="NAME",

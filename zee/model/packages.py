@@ -3,7 +3,9 @@
 A package is a directory holding a `package.xml`; its name is the file's `<name>`, not the folder's. Places
 searched, in this order (the first package of a name wins):
 
-1. every `--package-path DIR`, searched below DIR (at most `SCAN_DEPTH` levels, not inside a package, not in
+1. every `--package-path NAME=DIR`: package NAME is DIR, package.xml or not (a repository checked out under
+   another name, with none: agilexrobotics/agx_arm_urdf is `agx_arm_description` to its URDFs);
+   every `--package-path DIR`, searched below DIR (at most `SCAN_DEPTH` levels, not inside a package, not in
    hidden folders or folders with a `COLCON_IGNORE`/`CATKIN_IGNORE` file);
 2. every directory of `ROS_PACKAGE_PATH`, searched the same way;
 3. every prefix of `AMENT_PREFIX_PATH`: `PREFIX/share/NAME`;
@@ -75,18 +77,22 @@ class PackageIndex:
     package_paths: tuple[Path, ...] = ()
     ros_package_path: tuple[Path, ...] = ()
     ament_prefix_path: tuple[Path, ...] = ()
+    named: tuple[tuple[str, Path], ...] = ()  # --package-path NAME=DIR
     _found: dict[str, Path] | None = field(default=None, repr=False)
     _answers: dict[tuple[str, Path | None], Path | None] = field(default_factory=dict, repr=False, compare=False)
     _names: dict[Path, str | None] = field(default_factory=dict, repr=False, compare=False)
 
     @classmethod
     def from_env(cls, package_paths: Iterable[str | Path] = ()) -> PackageIndex:
-        return cls(tuple(Path(p) for p in package_paths), tuple(_env_paths("ROS_PACKAGE_PATH")),
-                   tuple(_env_paths("AMENT_PREFIX_PATH")))
+        entries = [str(p) for p in package_paths]
+        named = tuple((name, Path(directory)) for e in entries if "=" in e
+                      for name, _, directory in [e.partition("=")])
+        return cls(tuple(Path(e) for e in entries if "=" not in e), tuple(_env_paths("ROS_PACKAGE_PATH")),
+                   tuple(_env_paths("AMENT_PREFIX_PATH")), named)
 
     def _packages(self) -> dict[str, Path]:
         if self._found is None:
-            self._found = {}
+            self._found = dict(self.named)
             for root in (*self.package_paths, *self.ros_package_path):
                 for name, directory in _scan(root):
                     self._found.setdefault(name, directory)
@@ -123,7 +129,8 @@ class PackageIndex:
 
     def searched(self, near: Path | None = None) -> str:
         """The places `find` looks in, for an error message."""
-        places = [f"--package-path {p}" for p in self.package_paths]
+        places = [f"--package-path {n}={p}" for n, p in self.named]
+        places += [f"--package-path {p}" for p in self.package_paths]
         places += [f"ROS_PACKAGE_PATH {p}" for p in self.ros_package_path]
         places += [f"AMENT_PREFIX_PATH {p}/share" for p in self.ament_prefix_path]
         if near is not None:
@@ -136,8 +143,9 @@ class PackageIndex:
         directory = self.find(name, near)
         if directory is None:
             raise UnresolvedPackage(
-                f"package '{name}' not found (searched: {self.searched(near)}); give its folder with "
-                "--package-path DIR", near, line, element,
+                f"package '{name}' not found (searched: {self.searched(near)}); give it with --package-path DIR "
+                f"(a folder with its package.xml below) or --package-path {name}=DIR (its folder)", near, line,
+                element,
             )
         return directory / rest
 
