@@ -607,14 +607,16 @@ class HandModel:
             j, tips = self.joint[name], [self.finger[t] for t in self.joint_tips[name]]
             if j.type != "prismatic" or name in given or len(tips) < 2 or not all(f.geometries for f in tips):
                 continue
-            spread = []
+            gaps = []  # of every pair of its tips, at the lower and at the upper limit
             for value in (j.lower, j.upper):
                 q = self.open_q.copy()
                 q[self.index(name)] = value
                 self._place(placed, q)
-                spread.append(sum(self._tip_gap(a, b, placed) for k, a in enumerate(tips) for b in tips[k + 1:]))
-            widest = j.upper if spread[1] > spread[0] else j.lower
-            if spread[0] != spread[1] and j.open != widest:
+                gaps.append([self._tip_gap(a, b, placed) for k, a in enumerate(tips) for b in tips[k + 1:]])
+            wide = 1 if sum(gaps[1]) > sum(gaps[0]) else 0
+            widest = (j.lower, j.upper)[wide]
+            # Jaws touching at both limits are a hand closed by design: left as described (as the Franka rule does).
+            if sum(gaps[0]) != sum(gaps[1]) and j.open != widest and min(gaps[wide]) > TOUCHING:
                 moved[name] = (f"opens at {widest:g}, where its jaws are farthest apart (zero clamped, {j.open:g}, "
                                f"is not), and closes at {j.upper if widest == j.lower else j.lower:g}; no SRDF open "
                                "state says otherwise")
