@@ -658,6 +658,13 @@ class HandModel:
         index, ±1.4 rad): the farther limit says nothing, and the lower one bent that index backwards. It closes
         towards the limit that brings the fingertip nearer the other fingertips at the open pose, as closing a
         hand does."""
+        from zee.model.roles import FLEXION, joint_roles  # roles read a built model: imported here
+
+        tied = [n for n in self.actuated if self.joint[n].upper - self.joint[n].open == self.joint[n].open
+                - self.joint[n].lower and len(self.joint_tips[n]) == 1]
+        if not tied:
+            return
+        roles = joint_roles(self)
         shapes = self.geom.geometryObjects
         for shape in shapes:
             shape.geometry.computeLocalAABB()
@@ -666,11 +673,6 @@ class HandModel:
             self._place(placed, q_act)
             return np.mean([placed.oMg[i].act(np.asarray(shapes[i].geometry.aabb_center)) for i in geometries], axis=0)
 
-        from zee.model.roles import FLEXION, joint_roles  # roles read a built model: imported here
-
-        tied = [n for n in self.actuated if self.joint[n].upper - self.joint[n].open == self.joint[n].open
-                - self.joint[n].lower and len(self.joint_tips[n]) == 1]
-        roles = joint_roles(self) if tied else {}
         ties: dict[str, bool] = {}
         for name in tied:
             j, tips = self.joint[name], self.joint_tips[name]
