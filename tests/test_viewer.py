@@ -112,10 +112,13 @@ class Browser:
         text = self.evaluate("document.body ? document.body.innerText : ''")
         raise AssertionError(f"timed out waiting for {what}; page text:\n{text}")
 
-    def click_button(self, label: str, timeout: float = 10) -> None:
+    def click_button(self, label: str, timeout: float = 30) -> None:
         """Click the button's centre with real mouse events, once the page has stopped moving it.
 
         Panels grow while hands come and go; a click aimed before the layout settles lands beside the button.
+        Settled is moving less than a pixel between two looks: the live figures beside it reflow the page by
+        fractions of one (under two CPU hogs its centre never held still to the 1/64 px for 10 s), which no click
+        on a button tens of pixels tall notices.
         """
         aim = (
             "(() => { const b = [...document.querySelectorAll('button')]"
@@ -129,7 +132,8 @@ class Browser:
         while True:
             box = self.evaluate(aim)
             assert box is not None, f"no button {label!r} on the page"
-            if box[2] and box == previous:
+            if box[2] and previous is not None and previous[2] and all(
+                    abs(a - b) < 1.0 for a, b in zip(box[:2], previous[:2], strict=True)):
                 break
             assert time.monotonic() < deadline, f"button {label!r} never stood still under the pointer: {box}"
             previous = box
