@@ -85,7 +85,8 @@ class Browser:
         for domain in ("Runtime", "Log", "Page"):
             self.call(f"{domain}.enable")
 
-    def call(self, method: str, timeout: float = 60, **params: Any) -> dict[str, Any]:
+    def call(self, method: str, timeout: float = 180, **params: Any) -> dict[str, Any]:
+        # 180 s: under two CPU hogs a starved Chromium took over 60 s to answer one evaluation.
         request = next(self._ids)
         self.ws.send(json.dumps({"id": request, "method": method, "params": params}))
         while True:
