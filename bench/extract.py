@@ -1,8 +1,10 @@
 """Extraction benchmark: zee's deterministic search against the reference framework's random sampling.
 
 For every corpus hand and every bundled hand: wall time of a full extraction (model load included, best of
-3) and its number of distance/collision queries. In the same run, a baseline that does what the reference
-framework does: random configurations of all actuated joints (5000 within limits for tight pinches, 5000
+3) and its number of distance/collision queries, its searches spread over as many processes as `zee extract`
+uses by default (the CPUs available: --workers; the SVH is timed with one too: svh_serial_s). In the same run,
+a baseline that does what the reference framework does (in one process, as the reference does): random
+configurations of all actuated joints (5000 within limits for tight pinches, 5000
 with revolute limits lifted to a full turn for loose ones, 3000 for multi-pinches), checking tip–tip pairs
 only with the same collision engine (coal through Pinocchio); like zee's, its loose pinches must bring the tips
 closer than at the open pose (judged on its own in-limit samples). A baseline pinch zee lacks is "missed".
@@ -10,11 +12,12 @@ closer than at the open pose (judged on its own in-limit samples). A baseline pi
 The wild corpus (real descriptions as checked out: xacro, packages, no SRDF; $ZEE_HANDS_WILD) is timed the
 same way, model load and xacro expansion included, without the baseline; target: every wild hand <= 2 s.
 
-Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s and more; the
-*_cpu_s fields are the same timings in CPU seconds (steadier on a shared machine); cpus, loadavg_start and
+Last line: one JSON object with svh_s, corpus_s, baseline_svh_s, missed_vs_baseline, wild_max_s, svh_serial_s,
+workers and more; the *_cpu_s fields are the same timings in CPU seconds of this process and its workers
+(steadier on a shared machine); cpus, loadavg_start and
 loadavg_end say how busy the machine was; contact_resolution_m is the tip resolution pinch contacts are
 bisected to (zee/extraction/pinch.py).
-Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N]
+Usage: python bench/extract.py [--hands DIR] [--wild DIR] [--seed N] [--workers N]
 """
 
 from __future__ import annotations
@@ -36,8 +39,9 @@ sys.path.insert(0, str(ROOT))
 
 from bench._load import MachineLoad  # noqa: E402
 from schemas import MultiPinchTight, PinchLoose, PinchTight  # noqa: E402
-from zee.extraction.extract import extract  # noqa: E402
+from zee.extraction.extract import Extraction, extract  # noqa: E402
 from zee.extraction.pinch import CONTACT_RESOLUTION  # noqa: E402
+from zee.extraction.workers import available_cpus  # noqa: E402
 from zee.hands import bundled  # noqa: E402
 from zee.model.hand import HandModel  # noqa: E402
 
@@ -120,20 +124,29 @@ def zee_pinches(actions: list) -> dict[str, set[tuple[str, ...]]]:
     }
 
 
-def wild_rows(directory: Path, repeat: int) -> dict[str, dict[str, object]]:
+def timed(urdf: Path, srdf: Path | None, workers: int, repeat: int
+          ) -> tuple[float, float, float, HandModel, Extraction]:
+    """Best-of-`repeat` wall and CPU seconds (workers' included) of loading and extracting a hand, the load's
+    share of the best run, and the last model and extraction."""
+    best = best_cpu = load_s = math.inf
+    for _ in range(repeat):
+        start, cpu = time.perf_counter(), time.process_time()
+        hand = HandModel(urdf, srdf)
+        loaded = time.perf_counter()
+        result = extract(hand, workers=workers)
+        elapsed = time.perf_counter() - start
+        best_cpu = min(best_cpu, time.process_time() - cpu + result.worker_cpu_s)
+        if elapsed < best:
+            best, load_s = elapsed, loaded - start
+    return best, best_cpu, load_s, hand, result
+
+
+def wild_rows(directory: Path, workers: int, repeat: int) -> dict[str, dict[str, object]]:
     """Best-of-`repeat` load + extraction time of every wild hand."""
     rows: dict[str, dict[str, object]] = {}
     for name, (urdf, srdf) in WILD_HANDS.items():
-        best = best_cpu = math.inf
-        for _ in range(repeat):
-            start, cpu = time.perf_counter(), time.process_time()
-            hand = HandModel(directory / urdf, directory / srdf if srdf else None)
-            loaded = time.perf_counter()
-            result = extract(hand)
-            elapsed = time.perf_counter() - start
-            best_cpu = min(best_cpu, time.process_time() - cpu)
-            if elapsed < best:
-                best, load_s = elapsed, loaded - start
+        best, best_cpu, load_s, hand, result = timed(directory / urdf, directory / srdf if srdf else None,
+                                                     workers, repeat)
         rows[name] = {"zee_s": round(best, 4), "zee_cpu_s": round(best_cpu, 4), "load_s": round(load_s, 4),
                       "zee_queries": result.queries,
                       "actions": len(result.catalog.actions), "fingers": len(hand.fingers),
@@ -154,6 +167,9 @@ def main() -> int:
                         help="the wild corpus (default: $ZEE_HANDS_WILD); skipped when absent")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--workers", type=int, default=available_cpus(),
+                        help="processes zee's searches are spread over, as `zee extract --jobs` (default: the CPUs "
+                        "available); the SVH is also timed with one (svh_serial_s)")
     args = parser.parse_args()
     load = MachineLoad()
     if not args.hands.is_dir():
@@ -165,13 +181,7 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     rows, missed = {}, []
     for name, (urdf, srdf) in hands.items():
-        best = best_cpu = math.inf
-        for _ in range(args.repeat):
-            start, cpu = time.perf_counter(), time.process_time()
-            hand = HandModel(urdf, srdf)
-            result = extract(hand)
-            best = min(best, time.perf_counter() - start)
-            best_cpu = min(best_cpu, time.process_time() - cpu)
+        best, best_cpu, _, hand, result = timed(urdf, srdf, args.workers, args.repeat)
         ours = zee_pinches(result.catalog.actions)
         start = time.perf_counter()
         theirs, baseline_queries, check_s = baseline(hand, rng)
@@ -193,10 +203,13 @@ def main() -> int:
               file=sys.stderr)
     for line in missed:
         print(f"MISSED {line}", file=sys.stderr)
-    wild = wild_rows(args.wild, args.repeat) if args.wild.is_dir() else {}
+    wild = wild_rows(args.wild, args.workers, args.repeat) if args.wild.is_dir() else {}
+    serial_svh_s = timed(*hands["schunk"], 1, args.repeat)[0] if args.workers > 1 else rows["schunk"]["zee_s"]
     corpus = [n for n in rows if not n.startswith("bundled:")]
     figures = {
         "svh_s": rows["schunk"]["zee_s"],
+        "svh_serial_s": round(serial_svh_s, 4),
+        "workers": args.workers,
         "corpus_s": round(sum(rows[n]["zee_s"] for n in corpus), 4),
         "baseline_svh_s": rows["schunk"]["baseline_s"],
         "baseline_corpus_s": round(sum(rows[n]["baseline_s"] for n in corpus), 4),
@@ -208,8 +221,8 @@ def main() -> int:
         "wild_max_s": max((r["zee_s"] for r in wild.values()), default=None),
         "wild_over_target": sorted(n for n, r in wild.items() if r["zee_s"] > WILD_TARGET_S),
         "wild": wild,
-        # The same figures in CPU seconds of this process: on a machine shared with other work they move far
-        # less than wall time (the targets are wall time on a quiet machine).
+        # The same figures in CPU seconds of this process and its workers: on a machine shared with other work
+        # they move far less than wall time (the targets are wall time on a quiet machine).
         "svh_cpu_s": rows["schunk"]["zee_cpu_s"],
         "corpus_cpu_s": round(sum(rows[n]["zee_cpu_s"] for n in corpus), 4),
         "wild_max_cpu_s": max((r["zee_cpu_s"] for r in wild.values()), default=None),

@@ -17,7 +17,8 @@ from schemas.catalog import DEFAULT_CONTACT_TOLERANCE
 from zee import bus
 from zee.catalog.source import resolve_hand
 from zee.cli.consoles import stderr, stdout
-from zee.cliargs import positive
+from zee.cliargs import integer_between, positive
+from zee.extraction.workers import available_cpus
 from zee.hands import DEFAULT_HAND
 from zee.model.handinput import HandOptions
 
@@ -97,18 +98,21 @@ def cmd_extract(args: argparse.Namespace) -> int:
     urdf, srdf = resolve_hand(args.urdf, args.srdf)
     options = HandOptions.from_args(args)
     start = time.perf_counter()
+    # Drawn when a search ends, with no refresh thread: the search workers are forked from this process, and a
+    # thread writing to stderr at that moment would leave its lock held in them.
     with Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        console=stderr, transient=True, disable=args.quiet,
+        console=stderr, transient=True, disable=args.quiet, auto_refresh=False,
     ) as progress:
         task = progress.add_task(f"loading {urdf.name}", total=None)
+        progress.refresh()
         hand = options.load(urdf, srdf, open_state=args.open_state)
 
         def report(what: str, done: int, total: int) -> None:
-            progress.update(task, description=f"searching {what}", completed=done, total=total)
+            progress.update(task, description=f"searching {what}", completed=done, total=total, refresh=True)
 
         result = extract(hand, bus.validate_hand_id(args.hand) if args.hand else None, report,
-                         tolerance=args.contact_tolerance, reference_rules=args.reference_rules)
+                         tolerance=args.contact_tolerance, reference_rules=args.reference_rules, workers=args.jobs)
     seconds = time.perf_counter() - start
     require_actions(hand, result.catalog)  # before anything is written
     if args.output:
@@ -158,6 +162,9 @@ def add_commands(sub: Any) -> None:
     p.add_argument("--reference-rules", action="store_true",
                    help="the reference framework's literal rules: trig closes every joint moving only the finger, "
                    "fing/tip flex are the chain's first/last, no self-collision check")
+    p.add_argument("-j", "--jobs", type=integer_between(1, 1024, "a number of processes"), default=available_cpus(),
+                   metavar="N", help="spread the pinch searches over N processes (default: the CPUs available, "
+                   f"{available_cpus()} here); the catalog is the same for any N")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     HandOptions.add_arguments(p)
     p.set_defaults(run=cmd_extract)

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from itertools import combinations
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +35,7 @@ from zee.errors import HandDescriptionError
 from zee.extraction.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
 from zee.extraction.pinch import PinchSearch
 from zee.extraction.selfcollision import SelfCollision
+from zee.extraction.workers import Job, Workers
 from zee.model.hand import HandModel
 from zee.model.roles import FLEXION, JointRole, joint_roles
 
@@ -46,6 +48,7 @@ MIN_TRAVEL = 0.01  # an action stopped by self-collision before 1 % of its way d
 class Extraction:
     catalog: ActionCatalog
     queries: int  # distance queries made by the pinch search
+    worker_cpu_s: float = 0.0  # CPU seconds spent in worker processes (this process's own are not counted)
 
 
 class NoActions(HandDescriptionError):
@@ -66,10 +69,12 @@ def require_actions(hand: HandModel, catalog: ActionCatalog) -> ActionCatalog:
 
 def extract(
     hand: HandModel, hand_id: str | None = None, progress: Progress | None = None,
-    tolerance: float = DEFAULT_CONTACT_TOLERANCE, reference_rules: bool = False,
+    tolerance: float = DEFAULT_CONTACT_TOLERANCE, reference_rules: bool = False, workers: int = 1,
 ) -> Extraction:
     """Every primitive action of `hand`. `tolerance` (m): shapes closer than this touch, and no two links may
-    overlap by more; `reference_rules`: the reference framework's literal rules (see the module docstring)."""
+    overlap by more; `reference_rules`: the reference framework's literal rules (see the module docstring);
+    `workers`: processes the pinch searches are spread over, forked from this one (workers.py says when that
+    is safe); the catalog is the same for any number."""
     if not (0.0 < tolerance < 0.01):
         raise ValueError(f"contact tolerance {tolerance} m is not in (0, 0.01)")
     actions: list[AnyAction] = []
@@ -85,7 +90,8 @@ def extract(
     stopper = _Stopper(hand, search.collision, rejected, notes)
     actions += stopper.keep(_finger_primitives(hand, rejected, roles if not reference_rules else None))
     actions += stopper.keep(_single_joint_multiple_tips(hand))
-    actions += _pinches(hand, search, rejected, progress)
+    with Workers(search, workers) as pool:
+        actions += _pinches(hand, pool, rejected, progress)
     catalog = ActionCatalog(
         hand=hand_id or hand.name,
         urdf_sha256=hand.urdf_sha256,
@@ -97,7 +103,7 @@ def extract(
         joint_roles={j: r.role for j, r in roles.items()},
         notes=notes,
     )
-    return Extraction(catalog, search.queries)
+    return Extraction(catalog, search.queries + pool.queries, pool.cpu_s)
 
 
 def _targets(hand: HandModel, q: np.ndarray, joints: list[str]) -> dict[str, float]:
@@ -187,9 +193,72 @@ def _contact(pair: tuple[str, str], witness: Witness) -> Contact:
     return Contact(list(pair), [float(v) for v in point], [float(v) for v in witness.normal], witness.distance)
 
 
+@dataclass
+class _PairOutcome:
+    """What the search of one pair of tips found: a pinch (tight, else loose, or none) and the rejections."""
+
+    tight: PinchTight | None
+    loose: PinchLoose | None
+    rejected: list[Rejection]
+    target: np.ndarray | None  # the tight pinch's pose: where multi-pinch searches start
+
+
+def _search_pair(search: PinchSearch, pair: tuple[str, str]) -> _PairOutcome:
+    hand, elements = search.hand, list(pair)
+    rejected: list[Rejection] = []
+    joints = hand.tips_of(pair)
+    open_distance = search.exact_distances(search.open, pair)[pair].distance
+    target = search.tight(pair)
+    if target is not None:
+        witness = search.exact_distances(target, pair)[pair]
+        closures, apertures = search.aperture_table(target, pair)
+        tight = PinchTight("pinch_tight", elements, _targets(hand, target, joints), _contact(pair, witness),
+                           open_distance, ApertureTable(closures, apertures))
+        return _PairOutcome(tight, None, rejected, target)
+    blocked, loose = search.blocked, None
+    closest, distance = search.closest(pair)
+    if distance >= open_distance - 1e-9:
+        rejected.append(Rejection("pinch_loose", elements, "the tips never come closer than at the open pose"))
+    elif not search.touches_when_lifted(pair):
+        rejected.append(Rejection(
+            "pinch_loose", elements,
+            f"the tips cannot touch even with the joint limits lifted (closest {distance:.4f} m within limits)",
+        ))
+    else:
+        witness = search.exact_distances(closest, pair)[pair]
+        closures, apertures = search.aperture_table(closest, pair)
+        loose = PinchLoose("pinch_loose", elements, _targets(hand, closest, joints), _contact(pair, witness),
+                           open_distance, ApertureTable(closures, apertures))
+    why = (f"the tips touch only where {blocked.describe()}" if blocked is not None
+           else f"the tips cannot touch within the joint limits (closest {distance:.4f} m)")
+    rejected.append(Rejection("pinch_tight", elements, why))
+    return _PairOutcome(None, loose, rejected, None)
+
+
+def _search_set(search: PinchSearch, job: tuple[tuple[str, ...], list[np.ndarray]]) -> MultiPinchTight | Rejection:
+    """A multi-pinch of the fingers from the starts given, or why there is none."""
+    fingers, starts = job
+    target = search.tight(fingers, starts)
+    if target is None:
+        why = "no pose found with every tip touching another of the set"
+        if search.blocked is not None:
+            why += f" (closest tried: {search.blocked.describe()})"
+        return Rejection("multi_pinch_tight", list(fingers), why)
+    distances = search.exact_distances(target, fingers)
+    contacts = [_contact(p, w) for p, w in distances.items() if search.exact.touching(*p)]
+    return MultiPinchTight(f"multi_pinch_tight_{len(fingers)}", list(fingers),
+                           _targets(search.hand, target, search.hand.tips_of(fingers)), contacts)
+
+
+def _set_label(fingers: tuple[str, ...]) -> str:
+    return f"multi_pinch_tight_{len(fingers)} {'–'.join(fingers)}"
+
+
 def _pinches(
-    hand: HandModel, search: PinchSearch, rejected: list[Rejection], progress: Progress | None
+    hand: HandModel, workers: Workers, rejected: list[Rejection], progress: Progress | None
 ) -> list[AnyAction]:
+    """Every pair's pinch, then every set's multi-pinch, searched as soon as the pairs it starts from are."""
+    search = workers.search
     names = [f.name for f in hand.fingers if f.geometries and hand.tips_of([f.name])]
     for f in hand.fingers:
         if f.name not in names:
@@ -197,70 +266,53 @@ def _pinches(
             rejected.append(Rejection("pinch_tight", [f.name], why))
     pairs = list(combinations(names, 2))
     sets = [s for n in range(3, len(names) + 1) for s in combinations(names, n)]
-    total, done = len(pairs) + len(sets), 0
+    outcomes: dict[tuple[str, str], _PairOutcome] = {}
+    found: dict[tuple[str, ...], MultiPinchTight | Rejection] = {}
+    unsearched = {fingers: set(combinations(fingers, 2)) for fingers in sets}  # pairs not searched yet
 
     def step(what: str) -> None:
-        nonlocal done
-        done += 1
         if progress:
-            progress(what, done, total)
+            progress(what, len(outcomes) + len(found), len(pairs) + len(sets))
 
-    tight_targets: dict[tuple[str, str], np.ndarray] = {}
-    pair_actions: list[AnyAction] = []
-    loose_actions: list[AnyAction] = []
-    for pair in pairs:
-        elements = list(pair)
-        joints = hand.tips_of(pair)
-        open_distance = search.exact_distances(search.open, pair)[pair].distance
-        target = search.tight(pair)
-        if target is not None:
-            tight_targets[pair] = target
-            witness = search.exact_distances(target, pair)[pair]
-            closures, apertures = search.aperture_table(target, pair)
-            pair_actions.append(PinchTight(
-                "pinch_tight", elements, _targets(hand, target, joints), _contact(pair, witness), open_distance,
-                ApertureTable(closures, apertures),
-            ))
-        else:
-            blocked = search.blocked
-            closest, distance = search.closest(pair)
-            if distance >= open_distance - 1e-9:
-                rejected.append(Rejection("pinch_loose", elements, "the tips never come closer than at the open pose"))
-            elif not search.touches_when_lifted(pair):
-                rejected.append(Rejection(
-                    "pinch_loose", elements,
-                    f"the tips cannot touch even with the joint limits lifted (closest {distance:.4f} m within limits)",
-                ))
-            else:
-                witness = search.exact_distances(closest, pair)[pair]
-                closures, apertures = search.aperture_table(closest, pair)
-                loose_actions.append(PinchLoose(
-                    "pinch_loose", elements, _targets(hand, closest, joints), _contact(pair, witness), open_distance,
-                    ApertureTable(closures, apertures),
-                ))
-            why = (f"the tips touch only where {blocked.describe()}" if blocked is not None
-                   else f"the tips cannot touch within the joint limits (closest {distance:.4f} m)")
-            rejected.append(Rejection("pinch_tight", elements, why))
+    def set_job(fingers: tuple[str, ...]) -> list[Job]:
+        """The set's search, from its pairs' pinch poses, or none when a tip has no partner there."""
+        inside = {p: t for p in pairs if set(p) <= set(fingers) and (t := outcomes[p].target) is not None}
+        alone = [f for f in fingers if not any(f in p for p in inside)]
+        if not alone:
+            return [(_search_set, (fingers, [search.merged(inside), *inside.values()]))]
+        found[fingers] = Rejection("multi_pinch_tight", list(fingers), f"{', '.join(alone)} cannot touch any other tip")
+        step(_set_label(fingers))
+        return []
+
+    def follow(job: Job, result: Any) -> list[Job]:  # a _PairOutcome, or a set's MultiPinchTight | Rejection
+        if job[0] is _search_set:
+            fingers = job[1][0]
+            found[fingers] = result
+            step(_set_label(fingers))
+            return []
+        pair = job[1]
+        outcomes[pair] = result
         step(f"pinch {pair[0]}–{pair[1]}")
+        ready = []
+        for fingers, left in unsearched.items():
+            if pair in left:
+                left.discard(pair)
+                if not left:
+                    ready += set_job(fingers)
+        return ready
 
-    multi: list[AnyAction] = []
-    for fingers in sets:
-        elements = list(fingers)
-        kind = f"multi_pinch_tight_{len(fingers)}"
-        alone = [f for f in fingers if not any(f in p and set(p) <= set(fingers) for p in tight_targets)]
-        if alone:
-            rejected.append(Rejection("multi_pinch_tight", elements, f"{', '.join(alone)} cannot touch any other tip"))
-        else:
-            inside = {p: t for p, t in tight_targets.items() if set(p) <= set(fingers)}
-            target = search.tight(fingers, [search.merged(inside), *inside.values()])
-            if target is None:
-                why = "no pose found with every tip touching another of the set"
-                if search.blocked is not None:
-                    why += f" (closest tried: {search.blocked.describe()})"
-                rejected.append(Rejection("multi_pinch_tight", elements, why))
-            else:
-                distances = search.exact_distances(target, fingers)
-                contacts = [_contact(p, w) for p, w in distances.items() if search.exact.touching(*p)]
-                multi.append(MultiPinchTight(kind, elements, _targets(hand, target, hand.tips_of(fingers)), contacts))
-        step(f"{kind} {'–'.join(fingers)}")
-    return pair_actions + loose_actions + multi
+    position = {elements: k for k, elements in enumerate([*pairs, *sets])}
+
+    def order(job: Job) -> tuple[int, int, int]:
+        """Pairs first (sets wait for them), then the larger sets: the longest searches."""
+        if job[0] is _search_set:
+            return 1, -len(job[1][0]), position[job[1][0]]
+        return 0, 0, position[job[1]]
+
+    workers.run([(_search_pair, pair) for pair in pairs], follow, order)
+    for pair in pairs:
+        rejected += outcomes[pair].rejected
+    rejected += [r for fingers in sets if isinstance(r := found[fingers], Rejection)]
+    tight: list[AnyAction] = [o.tight for p in pairs if (o := outcomes[p]).tight is not None]
+    loose: list[AnyAction] = [o.loose for p in pairs if (o := outcomes[p]).loose is not None]
+    return tight + loose + [m for fingers in sets if isinstance(m := found[fingers], MultiPinchTight)]
