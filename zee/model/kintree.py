@@ -13,7 +13,8 @@ Inference (from a start link, the URDF root by default):
   fingers hang from a palm link of their own, one joint from the palm; an Inspire thumb's linkage bars branch
   three joints but 4 cm from it);
 * the **fingers** are the paths from the palm to the leaves below it that pass a moving joint and reach a link
-  with geometry after it; each is named after its fingertip, the last link with geometry on it. A path whose
+  with geometry after it, moved by at most FINGER_ACTUATORS actuated joints (more make an arm: a robot with no
+  hand is not a hand); each is named after its fingertip, the last link with geometry on it. A path whose
   moving joints are a strict beginning of another finger's (a sensor frame on a middle phalanx) is part of that
   finger, of two paths with the same moving joints the one reaching the deepest geometry is kept, and a one-body
   branch driven only by actuators that also drive a finger of several bodies may be a linkage bar (a Robotiq inner
@@ -34,6 +35,9 @@ from zee.errors import HandDescriptionError
 # length of its joint offsets (a finger is rarely 15 cm long from the palm; an arm, even a small humanoid's, is more).
 ARM_JOINTS = 2
 ARM_LENGTH = 0.15  # m
+# A finger has at most five joints of its own (a Shadow little finger's LFJ1-5); a chain from the palm with more
+# actuators is an arm (6 or 7), as on a robot with no hand, whose torso would otherwise pass for a palm.
+FINGER_ACTUATORS = 5
 
 
 class NotAHand(HandDescriptionError):
@@ -212,13 +216,16 @@ class KinTree:
 
         walk(palm, (), ())
         dropped: list[tuple[str, str]] = []
+        arms: list[str] = []  # tips of chains with an arm's actuators
         kept: list[tuple[str, tuple[str, ...], tuple[str, ...]]] = []
         for index, (tip, moving, bodies) in enumerate(candidates):
             longer = next((t for t, m, _ in candidates if len(m) > len(moving) and m[:len(moving)] == moving), None)
             # Of the paths after the same moving joints: the one with the most bodies, then the first.
             rivals = [i for i, (_, m, _) in enumerate(candidates) if m == moving]
             best = max(rivals, key=lambda i: (len(candidates[i][2]), -i))
-            if longer is not None:
+            if len({self.driver(j) for j in moving}) > FINGER_ACTUATORS:
+                arms.append(tip)
+            elif longer is not None:
                 dropped.append((tip, f"branches off the finger ending at '{longer}'"))
             elif best != index:
                 dropped.append((tip, f"a frame beside the tip '{candidates[best][0]}' after the same joints"))
@@ -232,6 +239,9 @@ class KinTree:
         bars = [(name, other) for name, (_, moving, bodies) in zip(names, kept, strict=True) if len(bodies) == 1
                 for other, (_, m, b) in zip(names, kept, strict=True)
                 if len(b) > 1 and {self.driver(j) for j in moving} <= {self.driver(j) for j in m}]
+        if arms:  # first, and once: an arm ends in many frames
+            dropped.insert(0, (", ".join(arms), f"arms, not fingers: more than {FINGER_ACTUATORS} actuated joints "
+                                                f"move each from '{palm}'"))
         if len(fingers) < 2:
             raise NotAHand(f"not a hand: fewer than two fingers branch from '{palm}' "
                            f"({'; '.join(f'{t}: {why}' for t, why in dropped) or 'no candidate'})")
