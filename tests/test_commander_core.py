@@ -5,11 +5,13 @@ from __future__ import annotations
 import contextlib
 from functools import cache
 from itertools import pairwise
+from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 from conftest import catalog
+from handtext import write_hand
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -356,3 +358,32 @@ def test_a_hand_whose_step_fails_leaves_the_others_stepped() -> None:
     for k in (0, 2):
         tick = ticks[k]
         assert isinstance(tick, Tick) and tick.setpoint is not None and tick.setpoint.goal_id == hands[k].goal.goal_id
+
+
+@pytest.mark.parametrize(("short", "status"), [(1e-3, GoalStatus.STALLED), (3e-4, GoalStatus.SUCCEEDED)])
+def test_a_jaw_a_millimetre_short_of_its_target_has_not_arrived(tmp_path: Path, short: float,
+                                                                  status: GoalStatus) -> None:
+    """A prismatic jaw's completion tolerance is half a millimetre (2 mm let a 20 mm aperture goal succeed at
+    18 mm): a jaw that follows its set-points but stops 1 mm short stalls, one 0.3 mm short arrives."""
+    hand = HandModel(*write_hand(tmp_path))
+    controller = HandController(hand.info("tiny"), extract(hand, "tiny").catalog)
+    (i,) = [controller.index["left_joint"]]
+
+    def measured(position: np.ndarray) -> HandState:
+        return HandState("tiny", 0, 0, list(controller.names), [float(p) for p in position])
+
+    position = controller.open.copy()
+    controller.on_state(measured(position), 0.0)
+    goal, _ = controller.start(GraspGoal("single_joint_multiple_tips_2", ["left_joint"], closure=100.0), 0.0)
+    target = goal.motion.target[i]
+    results: list = []
+    for t in np.arange(0.01, 5.0, 0.01):
+        tick = controller.on_state(measured(position), float(t))
+        results += tick.results
+        if results:
+            break
+        if tick.setpoint is not None:
+            position = np.array(tick.setpoint.position)
+            position[i] = min(position[i], target - short)  # follows, but never nearer than `short`
+    (result,) = results
+    assert result.status == status, result

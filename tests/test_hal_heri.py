@@ -40,6 +40,7 @@ from schemas.messages import (
     JointSetpoint,
     decode,
 )
+from services.commander.core import completion_tolerance
 from services.hal_heri import xbot2 as w
 from services.hal_heri.config import HeriConfig
 from services.hal_heri.faults import HeriFault
@@ -756,7 +757,8 @@ def test_end_to_end_every_trig_and_a_blocked_motor(tmp_path: Path, zsession: tup
                 result = result_of(HAND, goal_id, 12.0)
                 assert result.status == GoalStatus.SUCCEEDED, result
                 for joint, target in trig.targets.items():
-                    tol = max(0.005 * (MODEL.joint[joint].upper - MODEL.joint[joint].lower), 2e-3)
+                    j = MODEL.joint[joint]
+                    tol = completion_tolerance(j.type, j.lower, j.upper)
                     assert abs(result.error[joint]) <= tol, result
                     st = watch.wait(lambda s: True, 1.0)
                     assert abs(pos(st, joint) - target) <= tol, (joint, pos(st, joint), target)

@@ -18,7 +18,7 @@ from conftest import corpus_files, seeded_catalogs, wait_streamed
 
 from schemas.messages import GoalStatus, GraspGoal, HandState
 from schemas.sim import Scene
-from services.commander.core import MIN_TOLERANCE, TOLERANCE_FRACTION
+from services.commander.core import completion_tolerance
 from zee import bus
 from zee.client import HandClient
 from zee.hands import bundled
@@ -186,7 +186,7 @@ def hals(stack: Stack, *hands: str) -> Iterator[None]:
 def within_tolerance(model: HandModel, error: dict[str, float]) -> bool:
     for joint, e in error.items():
         j = model.joint[joint]
-        if abs(e) > max(TOLERANCE_FRACTION * (j.upper - j.lower), MIN_TOLERANCE):
+        if abs(e) > completion_tolerance(j.type, j.lower, j.upper):
             return False
     return True
 

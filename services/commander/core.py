@@ -46,7 +46,11 @@ STALL_SECONDS = 0.75
 STALL_SAMPLES = 10  # ... seen in this many states at least: a frozen stream or host is not a stall
 JUDGE_GAP_S = 0.1  # a motion not judged for this long restarts its stall clock
 FEEDBACK_PERIOD_S = 0.04  # 25 Hz feedback is plenty for people and UIs
-MIN_TOLERANCE = 2e-3  # rad (or m for prismatic joints) — completion tolerance floor
+MIN_TOLERANCE = 2e-3  # rad — completion tolerance floor of a revolute joint
+# m — of a prismatic one: 2 mm let a 20 mm aperture goal succeed at 18 mm (two jaws, 1 mm short each); half a
+# millimetre is still above half the position step of servo grippers (Robotiq's 255 steps: 0.2 mm on a Hand-E,
+# 0.33 mm on 85 mm of a 2F-85 jaw), so a target between two steps is reached.
+MIN_TOLERANCE_PRISMATIC = 5e-4
 TOLERANCE_FRACTION = 0.005  # of the joint range
 APERTURE_SLACK = 1e-3  # m: a hair beyond the open gap still means "open", below the closest means "closed"
 PEAK_VELOCITY_FACTOR = 1.875  # minimum-jerk peak velocity = 1.875 · distance / duration
@@ -197,6 +201,12 @@ class Tick:
     results: list[GoalResult] = field(default_factory=list)
 
 
+def completion_tolerance(kind: str, lower: float, upper: float) -> float:
+    """How near its target a joint of this type and range must come for its motion to be done (rad, or m for a
+    prismatic one)."""
+    return max(TOLERANCE_FRACTION * (upper - lower), MIN_TOLERANCE_PRISMATIC if kind == "prismatic" else MIN_TOLERANCE)
+
+
 class HandController:
     """Goal execution for one hand."""
 
@@ -213,7 +223,8 @@ class HandController:
                                   for n in self.names])
         self.effort = np.array([joints[n].effort for n in self.names])
         self.open = np.array([joints[n].open for n in self.names])
-        self.tolerance = np.maximum(TOLERANCE_FRACTION * (self.upper - self.lower), MIN_TOLERANCE)
+        self.tolerance = np.array([completion_tolerance(joints[n].type, joints[n].lower, joints[n].upper)
+                                   for n in self.names])
         self.index = {n: i for i, n in enumerate(self.names)}
         self.reference: np.ndarray | None = None  # set from the first measured state
         self.measured: np.ndarray | None = None
