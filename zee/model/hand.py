@@ -533,10 +533,8 @@ class HandModel:
             return {self.tree.driver(j) for j in f.chain}
 
         def halfway(joints: set[str]) -> np.ndarray:
-            moved = [self.index(d) for d in joints if d in self._actuated_index]
-            q = self.open_q.copy()
-            q[moved] = 0.5 * (self.open_q[moved] + self.closed_q[moved])
-            return q
+            return self._open_but({d: 0.5 * (self.joint[d].open + self.joint[d].closed) for d in joints
+                                   if d in self._actuated_index})
 
         bars: dict[str, str] = {}
         # One-body fingers driven with a finger of several bodies (kintree): a bar when it touches that finger,
@@ -609,9 +607,7 @@ class HandModel:
                 continue
             gaps = []  # of every pair of its tips, at the lower and at the upper limit
             for value in (j.lower, j.upper):
-                q = self.open_q.copy()
-                q[self.index(name)] = value
-                self._place(placed, q)
+                self._place(placed, self._open_but({name: value}))
                 gaps.append([self._tip_gap(a, b, placed) for k, a in enumerate(tips) for b in tips[k + 1:]])
             wide = 1 if sum(gaps[1]) > sum(gaps[0]) else 0
             widest = (j.lower, j.upper)[wide]
@@ -630,6 +626,13 @@ class HandModel:
         self._place(placed, self.open_q)
         return [(a, b) for k, a in enumerate(self.fingers) for b in self.fingers[k + 1:]
                 if a.geometries and b.geometries and self._tip_gap(a, b, placed) <= TOUCHING]
+
+    def _open_but(self, values: dict[str, float]) -> np.ndarray:
+        """The open pose's actuated positions with these actuated joints at these values."""
+        q = self.open_q.copy()
+        for name, value in values.items():
+            q[self.index(name)] = value
+        return q
 
     def _place(self, placed: pin.GeometryData, q_act: np.ndarray) -> None:
         """Pose every geometry in `placed` at actuated positions `q_act`."""
@@ -685,9 +688,8 @@ class HandModel:
             target = centre(self.open_q, others)
             gaps = []
             for value in (j.lower, j.upper):
-                q = self.open_q.copy()
-                q[self.index(name)] = value
-                gaps.append(float(np.linalg.norm(centre(q, list(finger.geometries)) - target)))
+                gaps.append(float(np.linalg.norm(centre(self._open_but({name: value}), list(finger.geometries))
+                                                 - target)))
             ties[name] = gaps[1] < gaps[0]
         if any(ties.values()):
             self.joints = [replace(j, tie_upper=True) if ties.get(j.name) else j for j in self.joints]
