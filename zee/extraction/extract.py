@@ -34,7 +34,6 @@ from schemas import (
 from zee.errors import HandDescriptionError
 from zee.extraction.geometry import DEFAULT_CONTACT_TOLERANCE, Witness
 from zee.extraction.pinch import PinchSearch
-from zee.extraction.selfcollision import SelfCollision
 from zee.extraction.workers import Job, Workers
 from zee.model.hand import HandModel
 from zee.model.roles import FLEXION, JointRole, joint_roles
@@ -87,10 +86,9 @@ def extract(
         notes += [Note("touching", list(search.collision.links_of(p)), f"overlap {1000 * d:.2f} mm at the open pose: "
                        "touching by design, not checked")
                   for p, d in search.collision.open_depth.items() if p in set(search.collision.touching_by_design)]
-    stopper = _Stopper(hand, search.collision, rejected, notes)
-    actions += stopper.keep(_finger_primitives(hand, rejected, roles if not reference_rules else None))
-    actions += stopper.keep(_single_joint_multiple_tips(hand))
     with Workers(search, workers) as pool:
+        actions += _stopped(pool, _finger_primitives(hand, rejected, roles if not reference_rules else None)
+                            + _single_joint_multiple_tips(hand), rejected, notes)
         actions += _pinches(hand, pool, rejected, progress)
     catalog = ActionCatalog(
         hand=hand_id or hand.name,
@@ -110,38 +108,49 @@ def _targets(hand: HandModel, q: np.ndarray, joints: list[str]) -> dict[str, flo
     return {name: float(q[hand.index(name)]) for name in joints}
 
 
-class _Stopper:
-    """Shortens single-finger and single-joint actions to where their path from open first blocks."""
+def _stop(search: PinchSearch, indexed: tuple[int, AnyAction]) -> tuple[AnyAction | None, Rejection | Note | None]:
+    """A single-finger or single-joint action shortened to where its path from open first blocks (with a note
+    saying so), or rejected when that is before MIN_TRAVEL of its way."""
+    hand, collision, (_, action) = search.hand, search.collision, indexed
+    assert collision is not None
+    kind = str(type(action).__struct_config__.tag)
+    pose = hand.open_q.copy()
+    for joint, value in action.targets.items():
+        pose[hand.index(joint)] = value
+    stopped, block = collision.stop(hand.open_q, pose, collision.relevant(action.targets))
+    if block is None:
+        return action, None
+    travel = max((abs(stopped[i] - hand.open_q[i]) / abs(pose[i] - hand.open_q[i])
+                  for i in (hand.index(j) for j in action.targets) if pose[i] != hand.open_q[i]), default=0.0)
+    if travel < MIN_TRAVEL:
+        return None, Rejection(kind, action.elements, f"cannot move: {block.describe()}")
+    action.targets = _targets(hand, stopped, list(action.targets))
+    return action, Note("stopped", [kind, *action.elements], f"stops at {100 * travel:.0f} % of its range: "
+                                                               f"{block.describe()}")
 
-    def __init__(self, hand: HandModel, collision: SelfCollision | None, rejected: list[Rejection],
-                 notes: list[Note]) -> None:
-        self.hand, self.collision, self.rejected, self.notes = hand, collision, rejected, notes
 
-    def keep(self, actions: list[AnyAction]) -> list[AnyAction]:
-        if self.collision is None:
-            return actions
-        kept = []
-        for action in actions:
-            kind = str(type(action).__struct_config__.tag)
-            pose = self.hand.open_q.copy()
-            for joint, value in action.targets.items():
-                pose[self.hand.index(joint)] = value
-            pairs = self.collision.relevant(action.targets)
-            stopped, block = self.collision.stop(self.hand.open_q, pose, pairs)
-            if block is None:
-                kept.append(action)
-                continue
-            travel = max((abs(stopped[i] - self.hand.open_q[i]) / abs(pose[i] - self.hand.open_q[i])
-                          for i in (self.hand.index(j) for j in action.targets) if pose[i] != self.hand.open_q[i]),
-                         default=0.0)
-            if travel < MIN_TRAVEL:
-                self.rejected.append(Rejection(kind, action.elements, f"cannot move: {block.describe()}"))
-                continue
-            action.targets = _targets(self.hand, stopped, list(action.targets))
-            self.notes.append(Note("stopped", [kind, *action.elements],
-                                   f"stops at {100 * travel:.0f} % of its range: {block.describe()}"))
+def _stopped(workers: Workers, actions: list[AnyAction], rejected: list[Rejection],
+             notes: list[Note]) -> list[AnyAction]:
+    """`_stop` of each action (none without self-collision checks: the reference rules), in their order."""
+    if workers.search.collision is None:
+        return actions
+    ended: dict[int, tuple[AnyAction | None, Rejection | Note | None]] = {}
+
+    def follow(job: Job, result: tuple[AnyAction | None, Rejection | Note | None]) -> list[Job]:
+        ended[job[1][0]] = result
+        return []
+
+    workers.run([(_stop, (k, a)) for k, a in enumerate(actions)], follow, lambda job: job[1][0])
+    kept = []
+    for k in range(len(actions)):
+        action, said = ended[k]
+        if isinstance(said, Rejection):
+            rejected.append(said)
+        elif said is not None:
+            notes.append(said)
+        if action is not None:
             kept.append(action)
-        return kept
+    return kept
 
 
 def _finger_primitives(
