@@ -25,10 +25,10 @@ def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str]:
     return code, " ".join(capsys.readouterr().err.split())
 
 
-def revolute(name: str, parent: str, child: str, limit: str = '<limit lower="0" upper="1" effort="1" velocity="1"/>'
-             ) -> str:
+def revolute(name: str, parent: str, child: str, limit: str = '<limit lower="0" upper="1" effort="1" velocity="1"/>',
+             offset: float = 0.04) -> str:
     return (f'<joint name="{name}" type="revolute"><parent link="{parent}"/><child link="{child}"/>'
-            f'<origin xyz="0 0 0.04"/><axis xyz="1 0 0"/>{limit}</joint>')
+            f'<origin xyz="0 0 {offset}"/><axis xyz="1 0 0"/>{limit}</joint>')
 
 
 def test_unresolvable_package_names_it_and_the_search(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
@@ -103,28 +103,31 @@ def test_a_tree_that_never_branches_is_not_a_hand(capsys: pytest.CaptureFixture[
     assert not (tmp_path / "arm.srdf").exists()
 
 
-def _chain(prefix: str, parent: str, joints: int) -> tuple[list[str], list[str]]:
+def _chain(prefix: str, parent: str, joints: int, offset: float = 0.04) -> tuple[list[str], list[str]]:
     """Links and revolute joints of a chain of `joints` links below `parent`, named prefix1, prefix2, ..."""
     links = [f"{prefix}{k}" for k in range(1, joints + 1)]
     return ([f'<link name="{link}">{BOX}</link>' for link in links],
-            [revolute(f"{link}_joint", above, link) for above, link in zip([parent, *links[:-1]], links, strict=True)])
+            [revolute(f"{link}_joint", above, link, offset=offset)
+             for above, link in zip([parent, *links[:-1]], links, strict=True)])
 
 
 def test_a_robot_with_arms_and_no_hand_is_not_a_hand(tmp_path: Path) -> None:
     """A torso with two six-joint arms and a one-joint head (Baxter without grippers, iCub's Gazebo model): its
-    arms are no fingers. The same arms with a five-joint chain on each are a hand's fingers (a finger has up to
-    five joints)."""
-    def robot(arm_joints: int) -> Path:
-        parts = [_chain(f"{side}_", "torso", arm_joints) for side in ("left", "right")] + [_chain("head", "torso", 1)]
-        urdf = tmp_path / f"robot{arm_joints}.urdf"
+    arms are no fingers. The same with five-joint chains, or seven-joint chains 1 cm apart (a PAL Hey5 finger's
+    cut linkage), is a hand's fingers: a finger has up to five joints, or is short."""
+    def robot(arm_joints: int, offset: float = 0.04) -> Path:
+        parts = [_chain(f"{side}_", "torso", arm_joints, offset) for side in ("left", "right")]
+        parts.append(_chain("head", "torso", 1))
+        urdf = tmp_path / f"robot{arm_joints}_{offset}.urdf"
         urdf.write_text(f'<robot name="robot"><link name="torso">{BOX}</link>'
                         + "".join(x for links, joints in parts for x in links + joints) + "</robot>")
         return urdf
 
-    with pytest.raises(NotAHand, match=r"left_6, right_6: arms, not fingers: more than 5 actuated joints move "
-                                       r"each from 'torso'"):
+    with pytest.raises(NotAHand, match=r"left_6, right_6: arms, not fingers: more than 5 actuated joints over "
+                                       r"15 cm or more from 'torso' to each"):
         HandModel(robot(6))
     assert sorted(f.name for f in HandModel(robot(5)).fingers) == ["head1", "left_5", "right_5"]
+    assert sorted(f.name for f in HandModel(robot(7, 0.01)).fingers) == ["head1", "left_7", "right_7"]
 
 
 def test_srdf_group_naming_a_missing_joint(tmp_path: Path) -> None:

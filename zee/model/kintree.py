@@ -13,8 +13,8 @@ Inference (from a start link, the URDF root by default):
   fingers hang from a palm link of their own, one joint from the palm; an Inspire thumb's linkage bars branch
   three joints but 4 cm from it);
 * the **fingers** are the paths from the palm to the leaves below it that pass a moving joint and reach a link
-  with geometry after it, moved by at most FINGER_ACTUATORS actuated joints (more make an arm: a robot with no
-  hand is not a hand); each is named after its fingertip, the last link with geometry on it. A path whose
+  with geometry after it, and not arms (more than FINGER_ACTUATORS actuated joints over ARM_LENGTH or more: a
+  robot with no hand is not a hand); each is named after its fingertip, the last link with geometry on it. A path whose
   moving joints are a strict beginning of another finger's (a sensor frame on a middle phalanx) is part of that
   finger, of two paths with the same moving joints the one reaching the deepest geometry is kept, and a one-body
   branch driven only by actuators that also drive a finger of several bodies may be a linkage bar (a Robotiq inner
@@ -35,8 +35,9 @@ from zee.errors import HandDescriptionError
 # length of its joint offsets (a finger is rarely 15 cm long from the palm; an arm, even a small humanoid's, is more).
 ARM_JOINTS = 2
 ARM_LENGTH = 0.15  # m
-# A finger has at most five joints of its own (a Shadow little finger's LFJ1-5); a chain from the palm with more
-# actuators is an arm (6 or 7), as on a robot with no hand, whose torso would otherwise pass for a palm.
+# A finger has at most five joints of its own (a Shadow little finger's LFJ1-5) or is short: a chain from the palm
+# with more actuators and ARM_LENGTH of joint offsets is an arm (6 or 7 joints), as on a robot with no hand, whose
+# torso would otherwise pass for a palm (a PAL Hey5 finger has seven joints, its linkage cut open, in 7 cm).
 FINGER_ACTUATORS = 5
 
 
@@ -202,6 +203,16 @@ class KinTree:
         walk(link, 0, 0.0)
         return found or [link]
 
+    def span(self, top: str, link: str) -> float:
+        """Sum of the joint offsets from the first moving joint below `top` down to `link` (one of its
+        descendants), m: how long a chain is, wherever on `top` it starts."""
+        offsets = []
+        while link != top:
+            joint, link = self.parent[link]
+            offsets.append((self.offset.get(joint, 0.0), joint in self.moving))
+        first = max((k for k, (_, moving) in enumerate(offsets) if moving), default=-1)
+        return sum(offset for offset, _ in offsets[:first])
+
     def _fingers(self, palm: str) -> Inference:
         # (tip, moving joints, links with geometry after the first moving joint) of every candidate path
         candidates: list[tuple[str, tuple[str, ...], tuple[str, ...]]] = []
@@ -223,7 +234,7 @@ class KinTree:
             # Of the paths after the same moving joints: the one with the most bodies, then the first.
             rivals = [i for i, (_, m, _) in enumerate(candidates) if m == moving]
             best = max(rivals, key=lambda i: (len(candidates[i][2]), -i))
-            if len({self.driver(j) for j in moving}) > FINGER_ACTUATORS:
+            if len({self.driver(j) for j in moving}) > FINGER_ACTUATORS and self.span(palm, tip) >= ARM_LENGTH:
                 arms.append(tip)
             elif longer is not None:
                 dropped.append((tip, f"branches off the finger ending at '{longer}'"))
@@ -241,7 +252,7 @@ class KinTree:
                 if len(b) > 1 and {self.driver(j) for j in moving} <= {self.driver(j) for j in m}]
         if arms:  # first, and once: an arm ends in many frames
             dropped.insert(0, (", ".join(arms), f"arms, not fingers: more than {FINGER_ACTUATORS} actuated joints "
-                                                f"move each from '{palm}'"))
+                                                f"over {100 * ARM_LENGTH:g} cm or more from '{palm}' to each"))
         if len(fingers) < 2:
             raise NotAHand(f"not a hand: fewer than two fingers branch from '{palm}' "
                            f"({'; '.join(f'{t}: {why}' for t, why in dropped) or 'no candidate'})")
