@@ -218,3 +218,40 @@ def test_a_joint_with_limits_symmetric_about_open_closes_towards_the_other_tips(
     assert trig == {"left": {"left_joint": 0.6}, "right": {"right_joint": -0.6}}
     # The model's closed bound says the same, so the commander's closing direction (stall semantics) agrees.
     assert (hand.joint["left_joint"].closed, hand.joint["right_joint"].closed) == (0.6, -0.6)
+
+
+PINNED_JAWS = """<?xml version="1.0"?>
+<robot name="pinned">
+  <link name="palm"><collision><geometry><box size="0.08 0.02 0.01"/></geometry></collision></link>
+""" + "".join(f"""  <link name="{side}"><collision><origin xyz="0 0 0.03"/>
+    <geometry><box size="0.01 0.01 0.06"/></geometry></collision></link>
+  <link name="{side}_pad"><collision><origin xyz="0 0 0.065"/>
+    <geometry><box size="0.01 0.01 0.01"/></geometry></collision></link>
+  <link name="{side}_knuckle"><collision><origin xyz="0 0 0.02"/>
+    <geometry><box size="0.01 0.01 0.04"/></geometry></collision></link>
+  <joint name="{side}_joint" type="revolute">
+    <parent link="palm"/><child link="{side}"/><origin xyz="{x} 0 0.005"/><axis xyz="0 1 0"/>
+    <limit lower="-0.5" upper="0.5" effort="1" velocity="1"/>
+  </joint>
+  <joint name="{side}_pad_joint" type="fixed"><parent link="{side}"/><child link="{side}_pad"/></joint>
+  <joint name="{side}_knuckle_joint" type="revolute">
+    <parent link="palm"/><child link="{side}_knuckle"/><origin xyz="{x + dx} 0 0.005"/><axis xyz="0 1 0"/>
+    <limit lower="-0.5" upper="0.5" effort="1" velocity="1"/><mimic joint="{side}_joint"/>
+  </joint>
+""" for side, x, dx in (("left", -0.03, 0.008), ("right", 0.03, -0.008))) + "</robot>\n"
+
+
+def test_links_fixed_to_a_pair_pinned_by_design_are_pinned_too(tmp_path: Path) -> None:
+    """A linkage the URDF cut open: each jaw's knuckle overlaps it at the open pose (touching by design, a
+    Robotiq 2F-85's inner finger in its inner knuckle), and the pad fixed to the jaw goes with it: pad and
+    knuckle are not checked either (the ROS-Industrial 2F-85 stopped at 7 % with its pad "entering" the knuckle).
+    The pads still may not enter each other or the palm."""
+    (tmp_path / "pinned.urdf").write_text(PINNED_JAWS)
+    hand = HandModel(tmp_path / "pinned.urdf")
+    search = PinchSearch(hand)
+    assert search.collision is not None
+    links = {frozenset(search.collision.links_of(p)) for p in search.collision.pairs}
+    pinned = {frozenset(search.collision.links_of(p)) for p in search.collision.touching_by_design}
+    assert pinned == {frozenset(("left", "left_knuckle")), frozenset(("right", "right_knuckle"))}
+    assert not links & {frozenset(("left_pad", "left_knuckle")), frozenset(("right_pad", "right_knuckle"))}
+    assert {frozenset(("left_pad", "right_pad")), frozenset(("left_pad", "right_knuckle"))} <= links

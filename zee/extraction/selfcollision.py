@@ -2,7 +2,7 @@
 
 Checked pairs are the model's collision pairs (adjacent links and SRDF `disable_collisions` excepted), less
 those that already overlap by more than half the contact tolerance at the open pose: they touch by design
-(as MoveIt disables pairs in collision at the default pose).
+(as MoveIt disables pairs in collision at the default pose), and so do the links fixed to either of them.
 
 Depth comes from coal's signed distance on convex shapes: primitives as they are, meshes by their convex
 hulls (coal gives a penetration depth for convex pairs, none for mesh–mesh). A hull may overlap where a
@@ -85,7 +85,11 @@ class SelfCollision:
         posed.set_configuration(hand.open_q)
         self.open_depth = {p: self.depth(p) for p in hand.collision_pairs}
         self.touching_by_design = [p for p, d in self.open_depth.items() if d > self.tolerance / 2]
-        self.pairs = [p for p in hand.collision_pairs if p not in set(self.touching_by_design)]
+        # Two bodies pinned together by design (a linkage the URDF cut open: a Robotiq 2F-85's inner finger in
+        # its inner knuckle) are so with every link fixed to them: the inner finger's pad goes with it.
+        body = [g.parentJoint for g in objects]
+        pinned = {frozenset((body[a], body[b])) for a, b in self.touching_by_design}
+        self.pairs = [p for p in hand.collision_pairs if frozenset((body[p[0]], body[p[1]])) not in pinned]
 
     # ------------------------------------------------------------------------------------------- pairs
 
