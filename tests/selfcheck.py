@@ -7,7 +7,9 @@ bounds their penetration depth (the shortest tried: a link wedged in a slot of a
 contact's normal, and may meet the slot's other side along the mean of all). The model supplies only what the
 description defines: the actuated → full joint map (mimics) and which link pairs are checked (adjacent and
 SRDF-disabled pairs excepted). Pairs already overlapping by more than half the tolerance at the open pose are
-touching by design and not checked (as MoveIt disables pairs in collision at the default pose). A pair whose
+touching by design and not checked (as MoveIt disables pairs in collision at the default pose), nor are the
+links fixed to either of them against each other (a Robotiq 2F-85's pad, fixed to an inner finger pinned in its
+inner knuckle). A pair whose
 bounding spheres (around each shape's own bounding box, which holds its hull) are apart is apart.
 """
 
@@ -135,7 +137,9 @@ class Checker:
         self, targets: dict[str, float], tolerance: float, allowed_links: set[frozenset[str]]
     ) -> list[Overlap]:
         """Pairs deeper than `tolerance` at the target or along the path from open (allowed link pairs excepted)."""
-        checked = [p for p in self.pairs if self.open_depth[p] <= tolerance / 2
+        body = [g.parentJoint for g in self.geom.geometryObjects]  # links fixed together share it
+        pinned = {frozenset((body[a], body[b])) for (a, b), d in self.open_depth.items() if d > tolerance / 2}
+        checked = [p for p in self.pairs if frozenset((body[p[0]], body[p[1]])) not in pinned
                    and frozenset((self.link[p[0]], self.link[p[1]])) not in allowed_links]
         target = self.hand.open_q.copy()
         for joint, value in targets.items():
