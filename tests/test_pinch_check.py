@@ -14,7 +14,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 from conftest import ALL_HANDS, extraction, hand_files, load_hand, tiered
-from handtext import URDF, write_hand
+from handtext import SRDF, URDF, write_hand
 
 from schemas import MultiPinchTight, PinchLoose, PinchTight
 from zee.extraction.extract import extract
@@ -110,3 +110,16 @@ def test_jaws_that_stop_just_short_of_each_other_are_a_loose_pinch(tmp_path: Pat
     reference = extract(hand, reference_rules=True)
     assert not [a for a in reference.catalog.actions if isinstance(a, PinchLoose | PinchTight)]
     assert any(r.kind == "pinch_loose" and "lifted" in r.reason for r in reference.catalog.rejected)
+
+
+def test_tips_touching_at_the_open_pose_make_no_pinch(tmp_path: Path) -> None:
+    """A pinch closes tips that are apart: two whose shapes already overlap open (PAL Hey5's actuator spheres,
+    inside its palm) would be a 'pinch' that moves nothing. Rejected, saying why."""
+    urdf = URDF.replace('<origin xyz="-0.02 0 0.005"/>', '<origin xyz="-0.001 0 0.005"/>')
+    urdf = urdf.replace('<origin xyz="0.02 0 0.005"/>', '<origin xyz="0.001 0 0.005"/>')
+    srdf = SRDF.replace("</robot>", '  <group_state name="open" group="fingers"><joint name="left_joint" value="0"/>'
+                                    "</group_state>\n</robot>")
+    catalog = extract(HandModel(*write_hand(tmp_path, urdf, srdf))).catalog
+    assert not [a for a in catalog.actions if isinstance(a, PinchTight | PinchLoose)]
+    (why,) = [r.reason for r in catalog.rejected if r.kind == "pinch_tight"]
+    assert why.startswith("the tips touch at the open pose already (gap -3.00 mm)"), why

@@ -217,6 +217,9 @@ def _search_pair(search: PinchSearch, pair: tuple[str, str]) -> _PairOutcome:
     rejected: list[Rejection] = []
     joints = hand.tips_of(pair)
     open_distance = search.exact_distances(search.open, pair)[pair].distance
+    if open_distance <= search.tolerance:  # a pinch would close nothing (PAL Hey5's actuator spheres in its palm)
+        why = f"the tips touch at the open pose already (gap {1000 * open_distance:.2f} mm)"
+        return _PairOutcome(None, None, [Rejection("pinch_tight", elements, why)], None)
     target = search.tight(pair)
     if target is not None:
         witness = search.exact_distances(target, pair)[pair]
