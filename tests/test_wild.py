@@ -274,6 +274,20 @@ def test_an_srdf_with_only_the_arm_group_never_makes_the_arm_a_finger(groups: st
     assert not {j for a in extract(hand).catalog.actions for j in a.targets} & set(PANDA_ARM)
 
 
+def test_a_group_of_both_jaws_joints_without_end_effector_is_the_hand(tmp_path: Path) -> None:
+    """MoveIt's Setup Assistant often writes a `gripper` group of the jaws' joints and no end effector (ROBOTIS's
+    RH-P12-RN-A): the group branches, so it is a hand's, not one finger from one jaw to the other (that made the
+    first jaw the palm and every joint 'outside the hand')."""
+    urdf, _ = wild_files("panda")
+    srdf = tmp_path / "gripper.srdf"
+    srdf.write_text('<?xml version="1.0"?><robot name="panda"><group name="gripper">'
+                    '<joint name="panda_finger_joint1"/><joint name="panda_finger_joint2"/></group></robot>')
+    hand = HandModel(urdf, srdf)
+    assert [f.name for f in hand.fingers] == ["panda_leftfinger", "panda_rightfinger"]
+    assert hand.palm == "panda_hand" and hand.outside == PANDA_ARM
+    assert "the group 'gripper' branches, a hand's" in hand.choice.reason
+
+
 def test_finger_groups_beside_an_arm_group_are_the_fingers(tmp_path: Path) -> None:
     urdf, _ = wild_files("panda")
     srdf = tmp_path / "arm_and_fingers.srdf"

@@ -14,7 +14,9 @@ End effector choice (every `<end_effector>` is considered):
 
 Without `<end_effector>`, every chain group without subgroups is a finger, unless a hand hangs below its tip (an
 arm's group in a MoveIt SRDF written for arm planning): then the fingers are inferred below the deepest such tip,
-which marks the hand's boundary. Without any chain group, the fingers are inferred from the whole URDF.
+which marks the hand's boundary. A group whose links branch (MoveIt's `gripper` group naming both jaws' joints)
+is a hand's, not a finger: with no finger chain, the fingers are inferred inside the first such group. Without
+any of these, the fingers are inferred from the whole URDF.
 """
 
 from __future__ import annotations
@@ -136,6 +138,15 @@ class Srdf:
     def _is_chain(group: ET.Element) -> bool:
         return group.find("chain") is not None or group.find("link") is not None or group.find("joint") is not None
 
+    def _branches(self, name: str, tree: KinTree) -> bool:
+        """Whether a group's links lie on more than one path from the root: a hand's group, not a finger's."""
+        links = self.group_links(name)
+        if not links:
+            return False
+        deepest = max(links, key=lambda link: len(tree.ancestors(link)))
+        path = {deepest, *tree.ancestors(deepest)}
+        return any(link not in path for link in links)
+
     def group_links(self, name: str) -> list[str]:
         group = self.groups[name]
         links = [el.get("name", "") for el in group.findall("link")]
@@ -196,8 +207,9 @@ class Srdf:
     def _choose_without_end_effector(self, tree: KinTree) -> HandChoice:
         """Chain groups without subgroups are the fingers, except those that carry a hand below their tip: a
         MoveIt SRDF written for an arm (xArm7 + Ability hand) has only the arm's group, and an arm is no finger."""
-        chains = [self._chain_spec(n, tree) for n, g in self.groups.items()
-                  if g.find("group") is None and self._is_chain(g)]
+        plain = [n for n, g in self.groups.items() if g.find("group") is None and self._is_chain(g)]
+        hands = [n for n in plain if self._branches(n, tree)]  # MoveIt's `gripper` group of both jaws' joints
+        chains = [self._chain_spec(n, tree) for n in plain if n not in hands]
         carriers = [c for c in chains if _carries_a_hand(tree, c.tip)]
         fingers = tuple(c for c in chains if c not in carriers)
         if fingers:
@@ -205,6 +217,12 @@ class Srdf:
             if carriers:
                 why += f" (not {', '.join(repr(c.name) for c in carriers)}: a hand hangs below its tip)"
             return HandChoice(fingers, None, None, None, why)
+        if hands:
+            inference = tree.infer(tree.common_ancestor(self.group_links(hands[0])))
+            return HandChoice(inference.fingers, None, None, inference.palm,
+                              f"no <end_effector>; the group '{hands[0]}' branches, a hand's: "
+                              f"{len(inference.fingers)} fingers inferred inside it (palm '{inference.palm}')",
+                              inference.dropped, inference.bars)
         if carriers:
             start = max((c.tip for c in carriers), key=lambda link: len(tree.ancestors(link)))
             inference = tree.infer(start)
