@@ -221,7 +221,7 @@ class Srdf:
             inference = tree.infer(tree.common_ancestor(self.group_links(hands[0])))
             return HandChoice(inference.fingers, None, None, inference.palm,
                               f"no <end_effector>; the group '{hands[0]}' branches, a hand's: "
-                              f"{len(inference.fingers)} fingers inferred inside it (palm '{inference.palm}')",
+                              f"fingers inferred inside it (palm '{inference.palm}')",
                               inference.dropped, inference.bars)
         if carriers:
             start = max((c.tip for c in carriers), key=lambda link: len(tree.ancestors(link)))
@@ -261,7 +261,7 @@ class Srdf:
                 try:
                     inference = tree.infer(tree.common_ancestor(self.group_links(group) or [tree.root]))
                     fingers, palm, dropped, bars = inference.fingers, inference.palm, inference.dropped, inference.bars
-                    how = f"{len(fingers)} fingers inferred inside its group '{group}' (palm '{palm}')"
+                    how = f"fingers inferred inside its group '{group}' (palm '{palm}')"
                 except NotAHand as exc:
                     how = f"its group '{group}' has no finger subgroups, and {exc.problem}"
             parent = ee.get("parent_group")
