@@ -38,7 +38,8 @@ class HandOptions:
                            help="the SRDF end effector to use (default: the one with the most fingers)")
         group.add_argument("--palm", metavar="LINK",
                            help="without an SRDF: the hand's palm link, where its fingers are inferred (for a URDF "
-                           "of several hands: a humanoid, a robot with two arms)")
+                           "of several hands: a humanoid, a robot with two arms); a link above it will do: the palm "
+                           "is then the first link below it where fingers branch, as the summary says")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> HandOptions:
