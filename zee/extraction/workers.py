@@ -1,12 +1,12 @@
-"""Pinch searches spread over worker processes forked from the extracting one.
+"""An extraction's searches (path stops, pairs, sets) spread over worker processes forked from the extracting one.
 
-Every pair and every set is searched on its own: the searches' caches (certificates, verdicts, mesh depths)
-save queries but change no decision, so splitting the work changes nothing in the catalog. Forked workers
-inherit the hand model and the search as loaded, so they start at once; coal and Pinocchio hold the GIL,
-which rules out threads.
+Each is done on its own: the searches' caches (certificates, verdicts, mesh depths) save queries but change no
+decision, so splitting the work changes nothing in the catalog. Forked workers inherit the hand model and the
+search as loaded, so they start at once; coal and Pinocchio hold the GIL, which rules out threads.
 
-Fork only from a process whose other threads the children never need: the CLI's progress bar is one (the
-children only search), a Zenoh session's threads are not, so services extract with one worker.
+Fork only from a process without threads the children could need: fork copies the calling thread alone, and a
+lock another thread holds stays held in the child. The CLI has none (its progress bar draws without a refresh
+thread); a Zenoh session's threads are such, so services extract with one worker.
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ def _run(job: Job) -> tuple[Any, int, float]:
 
 def _ignore_interrupts() -> None:
     """Ctrl-C reaches the whole process group: the extracting process stops the workers, which stay quiet.
-    A worker is forked with SIGINT blocked (`Workers.__enter__`), so one sent before this is dropped too."""
+    A worker is forked with SIGINT blocked (`Workers._fork`), so one sent before this is dropped too."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
