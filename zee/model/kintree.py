@@ -206,12 +206,9 @@ class KinTree:
     def span(self, top: str, link: str) -> float:
         """Sum of the joint offsets from the first moving joint below `top` down to `link` (one of its
         descendants), m: how long a chain is, wherever on `top` it starts."""
-        offsets = []
-        while link != top:
-            joint, link = self.parent[link]
-            offsets.append((self.offset.get(joint, 0.0), joint in self.moving))
-        first = max((k for k, (_, moving) in enumerate(offsets) if moving), default=-1)
-        return sum(offset for offset, _ in offsets[:first])
+        chain = self.joints_above(link)[len(self.joints_above(top)):]
+        first = next((k for k, joint in enumerate(chain) if joint in self.moving), len(chain))
+        return sum(self.offset.get(joint, 0.0) for joint in chain[first + 1:])
 
     def _fingers(self, palm: str) -> Inference:
         # (tip, moving joints, links with geometry after the first moving joint) of every candidate path
